@@ -1,0 +1,31 @@
+# Set-up and checks.  `make demo` and `make test` are all a newcomer needs.
+PYTHON ?= python3
+VENV   ?= .venv
+# Pin torch: an unpinned install would resolve a multi-GB CUDA build.
+TORCH  ?= torch==2.13.0
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test sanitize bench clean
+
+$(STAMP): pyproject.toml CMakeLists.txt $(wildcard cpp/*/*.cpp cpp/*/*.hpp)
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH)" ".[sdt,test]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/stlrob eval "G(x < 1 & (!(v < 2) -> F[1,5] v < 2))" examples/traj.csv --prefix
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+sanitize: $(STAMP)
+	$(BIN)/python -m pip install -q pybind11 cmeel-eigen ninja
+	PATH=$(abspath $(BIN)):$$PATH tools/sanitize.sh
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/stl_speed.py
+
+clean:
+	rm -rf $(VENV) build

@@ -1,0 +1,147 @@
+// Bindings of the compiled program, the offline evaluator and the online monitor.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <memory>
+#include <thread>
+#include <tuple>
+#include <vector>
+
+#include "stlrob/offline.hpp"
+#include "stlrob/online.hpp"
+
+namespace py = pybind11;
+using namespace stlrob;
+
+namespace {
+
+using Rows = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using NodeTuple = std::tuple<int, int, int, int, double, int, int64_t, int64_t>;
+
+std::shared_ptr<const Program> make_program(const std::vector<NodeTuple>& nodes, int n_columns, int boundary,
+                                            bool strict_until, double rho_max) {
+  auto prog = std::make_shared<Program>();
+  prog->n_columns = n_columns;
+  prog->options.boundary = boundary == 1 ? Boundary::Pad : Boundary::Clip;
+  prog->options.strict_until = strict_until;
+  prog->options.rho_max = rho_max;
+  for (const auto& [op, lhs, rhs, column, value, agg, lo, hi] : nodes) {
+    if (op < 0 || op > static_cast<int>(Op::SinceInf)) throw std::invalid_argument("unknown op code");
+    Node nd;
+    nd.op = static_cast<Op>(op);
+    nd.lhs = lhs;
+    nd.rhs = rhs;
+    nd.column = column;
+    nd.value = value;
+    nd.agg = agg == 1 ? Agg::Max : Agg::Min;
+    nd.lo = lo;
+    nd.hi = hi;
+    prog->nodes.push_back(nd);
+  }
+  prog->analyze();
+  return prog;
+}
+
+Trace as_trace(const Rows& rows, int64_t n_columns) {
+  if (rows.ndim() != 2) throw std::invalid_argument("expected a 2-D array of samples");
+  if (rows.shape(1) != n_columns)
+    throw std::invalid_argument("expected " + std::to_string(n_columns) + " columns, got " +
+                                std::to_string(rows.shape(1)));
+  return Trace{rows.data(), rows.shape(0), rows.shape(1)};
+}
+
+class PyMonitor {
+ public:
+  PyMonitor(const std::vector<NodeTuple>& nodes, int n_columns, int boundary, bool strict_until, double rho_max)
+      : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max)) {}
+
+  py::array_t<double> run(int what, const Rows& rows) {
+    const Trace tr = as_trace(rows, prog_->n_columns);
+    py::array_t<double> out(tr.rows);
+    double* dst = out.mutable_data();
+    {
+      py::gil_scoped_release nogil;
+      Evaluator ev(prog_);
+      ev.run(static_cast<Output>(what), tr, dst);
+    }
+    return out;
+  }
+
+  py::array_t<double> batch(int what, const Rows& rows, const std::vector<int64_t>& lengths, int threads) {
+    const Trace tr = as_trace(rows, prog_->n_columns);
+    const int64_t n_out = what < 0 ? static_cast<int64_t>(lengths.size()) : tr.rows;
+    py::array_t<double> out(n_out);
+    double* dst = out.mutable_data();
+    {
+      py::gil_scoped_release nogil;
+      if (what < 0) robustness_batch(prog_, tr, lengths, threads, dst);
+      else run_batch(prog_, static_cast<Output>(what), tr, lengths, threads, dst);
+    }
+    return out;
+  }
+
+  py::dict analysis() const {
+    py::dict d;
+    d["horizon"] = prog_->horizon;
+    d["pad_front"] = prog_->pad_front;
+    d["pad_back"] = prog_->pad_back;
+    d["has_past"] = prog_->has_past;
+    d["has_future"] = prog_->has_future;
+    return d;
+  }
+
+  std::shared_ptr<const Program> program() const { return prog_; }
+
+ private:
+  std::shared_ptr<const Program> prog_;
+};
+
+class PyOnline {
+ public:
+  explicit PyOnline(const PyMonitor& m) : mon_(m.program(), Anchor::Start), n_columns_(m.program()->n_columns) {}
+  double push(const Rows& sample) {
+    if (sample.ndim() != 1 || sample.shape(0) != n_columns_)
+      throw std::invalid_argument("a sample must be a 1-D array of " + std::to_string(n_columns_) + " values");
+    return mon_.push(sample.data(), mon_.steps());
+  }
+  void reset() { mon_.reset(); }
+  int64_t steps() const { return mon_.steps(); }
+  int64_t memory() const { return mon_.memory(); }
+
+ private:
+  OnlineMonitor mon_;
+  int64_t n_columns_;
+};
+
+}  // namespace
+
+void register_monitor(py::module_& m) {
+  static py::exception<NanError> nan_error(m, "NanError", PyExc_ValueError);
+  py::register_exception_translator([](std::exception_ptr p) {
+    try {
+      if (p) std::rethrow_exception(p);
+    } catch (const NanError& e) {
+      py::object args = py::make_tuple(e.what(), e.node, e.index);
+      PyErr_SetObject(nan_error.ptr(), args.ptr());
+    }
+  });
+
+  py::class_<PyMonitor>(m, "Monitor")
+      .def(py::init<const std::vector<NodeTuple>&, int, int, bool, double>(), py::arg("nodes"),
+           py::arg("n_columns"), py::arg("boundary"), py::arg("strict_until"), py::arg("rho_max"))
+      .def("run", &PyMonitor::run, py::arg("what"), py::arg("rows"),
+           "what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns) float64")
+      .def("batch", &PyMonitor::batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("threads"),
+           "what: 0 signal, 1 suffix, 2 prefix, -1 robustness per episode")
+      .def("analysis", &PyMonitor::analysis);
+
+  py::class_<PyOnline>(m, "Online")
+      .def(py::init<const PyMonitor&>(), py::arg("monitor"))
+      .def("push", &PyOnline::push, py::arg("sample"))
+      .def("reset", &PyOnline::reset)
+      .def_property_readonly("steps", &PyOnline::steps)
+      .def_property_readonly("memory", &PyOnline::memory);
+
+  m.attr("hardware_threads") = static_cast<int>(std::thread::hardware_concurrency());
+}

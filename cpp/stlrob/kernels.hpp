@@ -1,0 +1,162 @@
+// Window kernels over arrays: sliding min/max (Lemire's monotone wedge) and the
+// unbounded until/since recursions.  Used by the offline evaluator on whole signals and
+// by the online monitor on the short stretch of recent positions it recomputes.
+//
+// References: D. Lemire, "Streaming maximum-minimum filter using no more than three
+// comparisons per element", Nordic Journal of Computing 13(4), 2006.  A. Donze,
+// T. Ferrere, O. Maler, "Efficient robust monitoring for STL", CAV 2013.
+#pragma once
+
+#include <algorithm>
+#include <cstdint>
+#include <vector>
+
+#include "stlrob/program.hpp"
+
+namespace stlrob {
+
+// A strided, shifted view of an array: view[k] is p[Dir * (k - off)].  Past windows are
+// future windows on the time-reversed view (Dir = -1), so each kernel is written once;
+// `off` lets a view start at index off without forming pointers outside the array.
+template <int Dir, class T>
+struct View {
+  T* p;
+  int64_t off = 0;
+  T& operator[](int64_t k) const { return p[Dir * (k - off)]; }
+};
+
+template <Agg A>
+inline bool at_least_as_good(double candidate, double incumbent) {
+  return A == Agg::Max ? candidate >= incumbent : candidate <= incumbent;
+}
+template <Agg A>
+inline double better(double x, double y) {
+  return A == Agg::Max ? std::max(x, y) : std::min(x, y);
+}
+
+// The monotone wedge: candidate indices for the best value of a sliding window whose
+// ends only move one way.  Elements enter at the back and expire from the front; values
+// along the wedge get strictly better towards the front, so front() is the window's
+// best.  Each index enters and leaves once: O(1) amortized per element regardless of
+// the window width.  Storage is a ring of power-of-two capacity.
+class MonoWedge {
+ public:
+  explicit MonoWedge(int64_t max_live = 16) { reserve(max_live); }
+  void reserve(int64_t max_live) {
+    int64_t cap = 16;
+    while (cap < max_live + 1) cap <<= 1;
+    idx_.assign(cap, 0);
+    val_.assign(cap, 0.0);
+    mask_ = cap - 1;
+    head_ = tail_ = 0;
+  }
+  void clear() { head_ = tail_ = 0; }
+  bool empty() const { return head_ == tail_; }
+  int64_t size() const { return tail_ - head_; }
+  template <Agg A>
+  void push(int64_t index, double value) {
+    while (!empty() && at_least_as_good<A>(value, val_[(tail_ - 1) & mask_])) --tail_;
+    if (size() == mask_) grow();
+    idx_[tail_ & mask_] = index;
+    val_[tail_ & mask_] = value;
+    ++tail_;
+  }
+  // Drop front elements whose index fails `keep` (indices enter in monotone order).
+  template <class Keep>
+  void pop_front_while_not(Keep keep) {
+    while (!empty() && !keep(idx_[head_ & mask_])) ++head_;
+  }
+  double front() const { return val_[head_ & mask_]; }
+  int64_t front_index() const { return idx_[head_ & mask_]; }
+
+ private:
+  void grow() {
+    std::vector<int64_t> idx(2 * (mask_ + 1));
+    std::vector<double> val(2 * (mask_ + 1));
+    for (int64_t k = head_; k < tail_; ++k) {
+      idx[k - head_] = idx_[k & mask_];
+      val[k - head_] = val_[k & mask_];
+    }
+    tail_ -= head_;
+    head_ = 0;
+    idx_.swap(idx);
+    val_.swap(val);
+    mask_ = static_cast<int64_t>(idx_.size()) - 1;
+  }
+  std::vector<int64_t> idx_;
+  std::vector<double> val_;
+  int64_t mask_ = 0, head_ = 0, tail_ = 0;
+};
+
+// out[i - i0] = agg of x[j] over the window [i+a, i+b] cut at `cut` (the last valid
+// index), for i in [i0, i1].  b == kInf is unbounded.  An empty window (i+a > cut) gives
+// `empty` in clip mode and x[cut] in pad mode.  Requires i0 + a >= 0 (all read indices
+// are valid) and, for the view, that x[cut] is readable.
+template <Agg A, class In, class Out>
+void window_kernel(In x, int64_t cut, int64_t i0, int64_t i1, int64_t a, int64_t b, Boundary boundary,
+                   double empty, Out out, MonoWedge& wedge) {
+  if (i1 < i0) return;
+  int64_t i = i1;
+  if (i + a > cut) {  // windows past the cut: empty (clip) or the last value (pad)
+    const double on_empty = boundary == Boundary::Pad ? x[cut] : empty;
+    for (; i >= i0 && i + a > cut; --i) out[i - i0] = on_empty;
+  }
+  if (i < i0) return;
+  if (b == kInf) {  // a running aggregate, scanned backwards from the cut
+    double acc = x[cut];
+    for (int64_t j = cut - 1; j > i + a; --j) acc = better<A>(acc, x[j]);
+    for (; i >= i0; --i) {
+      acc = better<A>(acc, x[i + a]);
+      out[i - i0] = acc;
+    }
+    return;
+  }
+  if (a == b) {  // a shift
+    for (; i >= i0; --i) out[i - i0] = x[i + a];
+    return;
+  }
+  wedge.clear();
+  for (int64_t j = std::min(i + b, cut); j > i + a; --j) wedge.push<A>(j, x[j]);
+  for (; i >= i0; --i) {
+    wedge.push<A>(i + a, x[i + a]);
+    const int64_t last = i + b;
+    wedge.pop_front_while_not([last](int64_t j) { return j <= last; });
+    out[i - i0] = wedge.front();
+  }
+}
+
+// The unbounded until p U q over positions [i0, i1] with windows cut at `cut`:
+//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'])        (nonstrict)
+//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'-1])      (strict; an empty min is `empty_inner`)
+// by the backward recursion u[j] = min(p[j], max(q[j], u[j+1])) (nonstrict) or
+// u[j] = max(min(q[j], empty_inner), min(p[j], u[j+1])) (strict).  `carry` is u[i1+1] when
+// i1 < cut (the recursion resumes there); in pad mode u[cut] is the value of the
+// infinite constant tail.  Since is the same on the time-reversed view.
+template <class In, class Out>
+void until_kernel(In p, In q, int64_t cut, int64_t i0, int64_t i1, bool strict, Boundary boundary,
+                  double empty_inner, double carry, Out out) {
+  if (i1 < i0) return;
+  double u = carry;
+  int64_t j = i1;
+  if (i1 == cut) {
+    const double pc = p[cut], qc = q[cut];
+    if (!strict) u = std::min(qc, pc);
+    else if (boundary == Boundary::Pad) u = std::max(std::min(qc, empty_inner), std::min(pc, qc));
+    else u = std::min(qc, empty_inner);
+    out[cut - i0] = u;
+    --j;
+  }
+  if (!strict) {
+    for (; j >= i0; --j) {
+      u = std::min(p[j], std::max(q[j], u));
+      out[j - i0] = u;
+    }
+  } else {
+    for (; j >= i0; --j) {
+      u = std::max(std::min(q[j], empty_inner), std::min(p[j], u));
+      out[j - i0] = u;
+    }
+  }
+}
+
+}  // namespace stlrob

@@ -1,0 +1,66 @@
+// Offline evaluation: the robustness signal, suffix and prefix of whole trajectories,
+// one at a time or in batches across threads.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "stlrob/kernels.hpp"
+#include "stlrob/program.hpp"
+
+namespace stlrob {
+
+// A NaN where a real value was required: in a signal (node is a Signal node) or produced
+// by a predicate's arithmetic.  `index` is the sample index in the trajectory.
+struct NanError : std::invalid_argument {
+  NanError(int32_t node_, int64_t index_)
+      : std::invalid_argument("NaN in node " + std::to_string(node_) + " at index " + std::to_string(index_)),
+        node(node_), index(index_) {}
+  int32_t node;
+  int64_t index;
+};
+
+// A trajectory: `rows` samples of `cols` doubles, row-major and contiguous.
+struct Trace {
+  const double* data = nullptr;
+  int64_t rows = 0;
+  int64_t cols = 0;
+};
+
+enum class Output : int32_t { Signal = 0, Suffix = 1, Prefix = 2 };
+
+// Evaluates a program on whole traces, keeping its buffers between calls.  Not
+// thread-safe: use one Evaluator per thread.
+class Evaluator {
+ public:
+  explicit Evaluator(std::shared_ptr<const Program> program);
+  // rho(phi, t) on the whole trace for every t (out has trace.rows entries).
+  void signal(const Trace& trace, double* out);
+  // suffix[t] = rho(s_t..s_{T-1}, 0, phi) and prefix[t] = rho(s_0..s_t, 0, phi).
+  void suffix(const Trace& trace, double* out);
+  void prefix(const Trace& trace, double* out);
+  void run(Output what, const Trace& trace, double* out);
+
+ private:
+  // Evaluate every node of `prog` over the (padded) trace; returns the root's buffer.
+  const std::vector<double>& evaluate(const Trace& trace);
+  std::shared_ptr<const Program> prog_;
+  std::shared_ptr<const Program> mirror_;  // for suffixes of formulas with past operators
+  std::vector<std::vector<double>> buffers_;
+  std::vector<int32_t> slot_, last_use_;
+  MonoWedge wedge_;
+};
+
+// Batch evaluation: `rows` concatenated trajectories with `lengths` (summing to the row
+// count); out gets one value per row (signal/suffix/prefix), on `threads` threads.
+// Results are bit-identical to one-by-one evaluation.
+void run_batch(std::shared_ptr<const Program> program, Output what, const Trace& rows,
+               const std::vector<int64_t>& lengths, int threads, double* out);
+// One robustness value per trajectory.
+void robustness_batch(std::shared_ptr<const Program> program, const Trace& rows,
+                      const std::vector<int64_t>& lengths, int threads, double* out);
+
+}  // namespace stlrob

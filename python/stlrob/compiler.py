@@ -1,0 +1,148 @@
+"""Lower a Formula to the flat node program of the C++ engine (cpp/stlrob/program.hpp).
+
+Every node yields one real signal.  Comparisons become subtractions, `!` negation,
+`&`/`|` min/max, `->` and `<->` min/max of negations, G/F/H/O sliding-window min/max,
+and bounded until/since the exact identity (docs/engine.md)
+
+    p U[a,b] q  ==  F[a,a]( H[1,a] p  &  p U q  &  F[0,b-a] q )
+
+(a variant for the strict form) with its mirror image for since.  Identical sub-programs are shared.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Sequence, Tuple
+
+from . import ast
+
+# Op codes of cpp/stlrob/program.hpp.
+SIGNAL, CONST, ADD, SUB, MUL, DIV, NEG, ABS, MIN, MAX, FUTURE, PAST, UNTIL_INF, SINCE_INF = range(14)
+AGG_MIN, AGG_MAX = 0, 1
+INF = -1
+_ARITH = {"+": ADD, "-": SUB, "*": MUL, "/": DIV}
+
+NodeTuple = Tuple[int, int, int, int, float, int, int, int]
+
+
+@dataclass(frozen=True)
+class Lowered:
+    nodes: List[NodeTuple]  # (op, lhs, rhs, column, value, agg, lo, hi), root last
+    labels: List[str]  # what each node computes, for error messages
+
+
+class _Builder:
+    def __init__(self, columns: Dict[str, int], rho_max: float, strict: bool):
+        self.columns, self.rho_max, self.strict = columns, rho_max, strict
+        self.nodes: List[NodeTuple] = []
+        self.labels: List[str] = []
+        self._index: Dict[tuple, int] = {}
+
+    def add(self, op, lhs=-1, rhs=-1, column=-1, value=0.0, agg=AGG_MIN, lo=0, hi=INF, label="") -> int:
+        key = (op, lhs, rhs, column, repr(float(value)), agg, lo, hi)
+        if key not in self._index:
+            self._index[key] = len(self.nodes)
+            self.nodes.append((op, lhs, rhs, column, float(value), agg, lo, hi))
+            self.labels.append(label)
+        return self._index[key]
+
+    def expr(self, e: ast.Expr) -> int:
+        if isinstance(e, ast.Num):
+            return self.add(CONST, value=e.value, label=str(e))
+        if isinstance(e, ast.Var):
+            return self.add(SIGNAL, column=self.columns[e.name], label=f"signal {e.name!r}")
+        if isinstance(e, ast.Neg):
+            return self.add(NEG, self.expr(e.arg), label=str(e))
+        if isinstance(e, ast.Abs):
+            return self.add(ABS, self.expr(e.arg), label=str(e))
+        if isinstance(e, ast.BinOp):
+            return self.add(_ARITH[e.op], self.expr(e.left), self.expr(e.right), label=f"expression {str(e)!r}")
+        msg = f"not an expression: {e!r}"
+        raise TypeError(msg)
+
+    def window(self, op, agg, child, lo, hi, empty=None) -> int:
+        """Sliding min/max; `empty` is the value of an empty window (default -+rho_max)."""
+        if empty is None:
+            empty = self.rho_max if agg == AGG_MIN else -self.rho_max
+        return self.add(op, child, value=empty, agg=agg, lo=lo, hi=INF if hi is None else hi)
+
+    def formula(self, f: ast.Formula) -> int:
+        if isinstance(f, ast.Const):
+            return self.add(CONST, value=self.rho_max if f.value else -self.rho_max)
+        if isinstance(f, ast.Compare):
+            left, right = self.expr(f.left), self.expr(f.right)
+            a, b = (right, left) if f.op in ("<", "<=") else (left, right)
+            return self.add(SUB, a, b, label=f"predicate {str(f)!r}")
+        if isinstance(f, ast.Not):
+            return self.add(NEG, self.formula(f.arg))
+        if isinstance(f, (ast.And, ast.Or, ast.Implies, ast.Iff)):
+            left, right = self.formula(f.left), self.formula(f.right)
+            if isinstance(f, ast.And):
+                return self.add(MIN, left, right)
+            if isinstance(f, ast.Or):
+                return self.add(MAX, left, right)
+            forward = self.add(MAX, self.add(NEG, left), right)
+            if isinstance(f, ast.Implies):
+                return forward
+            return self.add(MIN, forward, self.add(MAX, left, self.add(NEG, right)))
+        if isinstance(f, ast._UnaryTemporal):
+            op = FUTURE if isinstance(f, (ast.Always, ast.Eventually)) else PAST
+            agg = AGG_MIN if isinstance(f, (ast.Always, ast.Historically)) else AGG_MAX
+            return self.window(op, agg, self.formula(f.arg), f.interval.lo, f.interval.hi)
+        if isinstance(f, (ast.Until, ast.Since)):
+            return self.until(f)
+        msg = f"not a formula: {f!r}"
+        raise TypeError(msg)
+
+    def until(self, f) -> int:
+        p, q = self.formula(f.left), self.formula(f.right)
+        a, b = f.interval.lo, f.interval.hi
+        future = isinstance(f, ast.Until)
+        same, other = (FUTURE, PAST) if future else (PAST, FUTURE)
+
+        def unbounded(empty_inner):
+            # UntilInf / SinceInf; `value` is what the strict form's empty inner min
+            # contributes (rho_max for the term t' = t; +inf once a guard precedes it).
+            return self.add(UNTIL_INF if future else SINCE_INF, p, q, value=empty_inner)
+
+        if not self.strict:
+            core = unbounded(self.rho_max)
+            if b is not None:  # the window on q, [0, b-a] after the shift by a
+                core = self.add(MIN, core, self.window(same, AGG_MAX, q, 0, b - a))
+        elif b is None:
+            core = unbounded(self.rho_max if a == 0 else math.inf)
+        else:
+            # Strict: the term t' = t has an empty inner min (rho_max, or nothing when
+            # a guard precedes it); for the later terms the inner min is non-increasing,
+            # so the window identity applies to them.
+            now = q if a > 0 else self.add(MIN, q, self.add(CONST, value=self.rho_max))
+            if b > a:
+                later = self.window(same, AGG_MAX, unbounded(math.inf), 1, 1, empty=-math.inf)
+                later = self.add(MIN, p, self.add(MIN, later, self.window(same, AGG_MAX, q, 1, b - a)))
+                now = self.add(MAX, now, later)
+            core = now
+        if a == 0:
+            return core
+        # p must also hold on the a steps before the window opens, then shift by a.
+        guard = self.window(other, AGG_MIN, p, 1, a)
+        return self.window(same, AGG_MAX, self.add(MIN, guard, core), a, a)
+
+
+def lower(formula: ast.Formula, columns: Sequence[str], rho_max: float, strict: bool = False) -> Lowered:
+    builder = _Builder({name: i for i, name in enumerate(columns)}, rho_max, strict)
+    root = builder.formula(formula)
+    # Keep only the nodes the root uses, in order (children before parents, root last).
+    used = {root}
+    for k in range(root, -1, -1):
+        if k in used:
+            used.update(c for c in builder.nodes[k][1:3] if c >= 0)
+    keep = sorted(used)
+    keep.remove(root)
+    keep.append(root)
+    new_index = {old: new for new, old in enumerate(keep)}
+    nodes = []
+    for k in keep:
+        op, lhs, rhs, *rest = builder.nodes[k]
+        nodes.append((op, new_index.get(lhs, -1), new_index.get(rhs, -1), *rest))
+    return Lowered(nodes, [builder.labels[k] for k in keep])

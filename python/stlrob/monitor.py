@@ -1,0 +1,301 @@
+"""The compiled monitor: robustness signal, prefix, suffix, batches and streaming."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from typing import List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from . import ast
+from .compiler import lower
+from .parser import parse
+
+try:
+    from . import _core
+except ImportError as err:  # pragma: no cover - only without a build
+    msg = (
+        "stlrob's compiled module stlrob._core is missing: build it with `pip install .` "
+        "(or `pip install --no-build-isolation -e . -Ceditable.rebuild=true` for development)"
+    )
+    raise ImportError(msg) from err
+
+Trajectory = Union[np.ndarray, Mapping, Sequence]
+_SIGNAL, _SUFFIX, _PREFIX, _ROBUSTNESS = 0, 1, 2, -1
+_BOUNDARIES = ("clip", "pad")
+_UNTILS = ("nonstrict", "strict")
+
+
+class Monitor:
+    """A formula compiled for fixed options.  Build one with `stlrob.compile`.
+
+    Trajectories are a (T, len(signals)) array whose columns follow `signals`, a mapping
+    of signal name to 1-D array, or a NumPy structured array with named fields.
+    """
+
+    def __init__(self, formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf):
+        self.formula: ast.Formula = parse(formula)
+        if boundary not in _BOUNDARIES:
+            msg = f"boundary must be one of {_BOUNDARIES}, got {boundary!r}"
+            raise ValueError(msg)
+        if until not in _UNTILS:
+            msg = f"until must be one of {_UNTILS}, got {until!r}"
+            raise ValueError(msg)
+        rho_max = float(rho_max)
+        if not rho_max > 0:
+            msg = f"rho_max must be positive (it may be inf), got {rho_max}"
+            raise ValueError(msg)
+        needed = self.formula.signals()
+        if signals is None:
+            signals = needed
+        else:
+            signals = tuple(signals)
+            missing = [s for s in needed if s not in signals]
+            if missing:
+                msg = f"the formula uses signals {missing} that are not in signals={list(signals)}"
+                raise KeyError(msg)
+            if len(set(signals)) != len(signals):
+                msg = f"duplicate names in signals={list(signals)}"
+                raise ValueError(msg)
+        self.signals: Tuple[str, ...] = signals
+        self.boundary, self.until, self.rho_max = boundary, until, rho_max
+        program = lower(self.formula, signals, rho_max, until == "strict")
+        self._labels = program.labels
+        self._core = _core.Monitor(program.nodes, len(signals), _BOUNDARIES.index(boundary), until == "strict", rho_max)
+
+    def __repr__(self) -> str:
+        return (f"Monitor({str(self.formula)!r}, signals={self.signals}, boundary={self.boundary!r}, "
+                f"until={self.until!r}, rho_max={self.rho_max})")
+
+    # ------------------------------------------------------------------ one trajectory
+    def signal(self, traj: Trajectory) -> np.ndarray:
+        """rho(phi, t) on the whole trajectory, for every t: shape (T,)."""
+        return self._run(_SIGNAL, traj)
+
+    def suffix(self, traj: Trajectory) -> np.ndarray:
+        """suffix[t] = rho(s_t..s_{T-1}, 0, phi) for every t: shape (T,)."""
+        return self._run(_SUFFIX, traj)
+
+    def prefix(self, traj: Trajectory) -> np.ndarray:
+        """prefix[t] = rho(s_0..s_t, 0, phi) for every t: shape (T,)."""
+        return self._run(_PREFIX, traj)
+
+    def robustness(self, traj: Trajectory) -> float:
+        """rho(phi, 0) on the whole trajectory."""
+        return float(self._run(_SIGNAL, traj)[0])
+
+    def satisfied(self, traj: Trajectory) -> bool:
+        """Whether the robustness at t=0 is positive."""
+        return self.robustness(traj) > 0
+
+    def online(self) -> "OnlineMonitor":
+        """A streaming monitor: push samples one at a time, get the prefix robustness."""
+        return OnlineMonitor(self)
+
+    # ------------------------------------------------------------------ batches
+    def signal_batch(self, trajs, lengths=None, threads: Optional[int] = None):
+        """`signal` of many trajectories; see `suffix_batch`."""
+        return self._batch(_SIGNAL, trajs, lengths, threads)
+
+    def suffix_batch(self, trajs, lengths=None, threads: Optional[int] = None):
+        """Suffixes of many trajectories, bit-identical to one-by-one calls.
+
+        `trajs` is either a list of trajectories (returns a list of arrays), or the rows
+        of all trajectories concatenated, (N, len(signals)) or a mapping/structured array
+        of N rows, with `lengths` (episode lengths summing to N; returns an (N,) array).
+        `threads`: worker threads (default: all cores); the GIL is released.
+        """
+        return self._batch(_SUFFIX, trajs, lengths, threads)
+
+    def prefix_batch(self, trajs, lengths=None, threads: Optional[int] = None):
+        """Prefixes of many trajectories; see `suffix_batch`."""
+        return self._batch(_PREFIX, trajs, lengths, threads)
+
+    def robustness_batch(self, trajs, lengths=None, threads: Optional[int] = None) -> np.ndarray:
+        """rho(phi, 0) of each trajectory: shape (number of trajectories,)."""
+        rows, lengths, _ = self._batch_rows(trajs, lengths)
+        return self._call(self._core.batch, _ROBUSTNESS, rows, lengths, _threads(threads), offsets=lengths)
+
+    # ------------------------------------------------------------------ internals
+    def rows(self, traj: Trajectory) -> np.ndarray:
+        """The trajectory as a C-contiguous (T, len(signals)) float64 array."""
+        return as_rows(traj, self.signals)
+
+    def _run(self, what: int, traj: Trajectory) -> np.ndarray:
+        rows = self.rows(traj)
+        return self._call(self._core.run, what, rows)
+
+    def _batch(self, what, trajs, lengths, threads):
+        rows, lengths, as_list = self._batch_rows(trajs, lengths)
+        out = self._call(self._core.batch, what, rows, lengths, _threads(threads), offsets=lengths)
+        if as_list:
+            return np.split(out, np.cumsum(lengths)[:-1])
+        return out
+
+    def _batch_rows(self, trajs, lengths):
+        if lengths is None:
+            if isinstance(trajs, (np.ndarray, Mapping)):
+                msg = "a concatenated batch needs lengths=[...]; pass a list of trajectories otherwise"
+                raise ValueError(msg)
+            parts = [self.rows(t) for t in trajs]
+            if not parts:
+                msg = "empty batch: no trajectories"
+                raise ValueError(msg)
+            lengths = [len(p) for p in parts]
+            return np.ascontiguousarray(np.concatenate(parts, axis=0)), lengths, True
+        lengths = np.asarray(lengths)
+        if lengths.ndim != 1 or not np.issubdtype(lengths.dtype, np.integer):
+            msg = f"lengths must be a 1-D sequence of integers, got {lengths.dtype} with shape {lengths.shape}"
+            raise TypeError(msg)
+        if (lengths <= 0).any():
+            msg = f"episode lengths must be positive; got {int(lengths.min())} at episode {int(np.argmin(lengths))}"
+            raise ValueError(msg)
+        rows = self.rows(trajs)
+        if int(lengths.sum()) != len(rows):
+            msg = f"lengths sum to {int(lengths.sum())} but the batch has {len(rows)} rows"
+            raise ValueError(msg)
+        return rows, [int(n) for n in lengths], False
+
+    def _call(self, fn, *args, offsets=None):
+        try:
+            return fn(*args)
+        except _core.NanError as err:
+            _, node, index = err.args
+            where = f"at index {index}"
+            if offsets is not None:
+                starts = np.cumsum([0] + list(offsets))
+                episode = int(np.searchsorted(starts, index, side="right") - 1)
+                where = f"at index {index - starts[episode]} of trajectory {episode} (row {index})"
+            msg = f"NaN in {self._labels[node] or 'a predicate'} {where}"
+            raise ValueError(msg) from None
+
+
+class OnlineMonitor:
+    """Streaming prefix robustness: `push(sample)` returns rho(s_0..s_t, 0, phi)."""
+
+    def __init__(self, monitor: Monitor):
+        self.monitor = monitor
+        self.signals = monitor.signals
+        self._core = _core.Online(monitor._core)
+
+    def push(self, sample) -> float:
+        """Add one sample (a sequence of len(signals) numbers in `signals` order, or a
+        mapping of name to number) and return the robustness of the samples so far."""
+        if isinstance(sample, Mapping):
+            sample = _mapping_sample(sample, self.signals)
+        elif not isinstance(sample, np.ndarray) or sample.dtype != np.float64:
+            sample = _numeric(np.asarray(sample), "sample")
+        try:
+            return self._core.push(sample)
+        except _core.NanError as err:
+            _, node, index = err.args
+            msg = f"NaN in {self.monitor._labels[node] or 'a predicate'} at step {index}"
+            raise ValueError(msg) from None
+
+    def reset(self) -> None:
+        """Forget all samples (start a new episode)."""
+        self._core.reset()
+
+    @property
+    def steps(self) -> int:
+        """Number of samples pushed since the last reset."""
+        return self._core.steps
+
+    @property
+    def memory(self) -> int:
+        """Number of doubles of state the monitor holds."""
+        return self._core.memory
+
+
+# ---------------------------------------------------------------------- input normalization
+def _threads(threads: Optional[int]) -> int:
+    if threads is None:
+        return max(1, os.cpu_count() or 1)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        msg = f"threads must be a positive integer, got {threads!r}"
+        raise ValueError(msg)
+    return threads
+
+
+def _numeric(a: np.ndarray, what: str) -> np.ndarray:
+    if a.dtype.kind not in "biuf":
+        msg = f"{what} must hold numbers, got dtype {a.dtype}"
+        raise TypeError(msg)
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _mapping_sample(sample: Mapping, signals) -> np.ndarray:
+    missing = [s for s in signals if s not in sample]
+    if missing:
+        msg = f"sample is missing signals {missing}; expected {list(signals)}"
+        raise KeyError(msg)
+    return _numeric(np.array([sample[s] for s in signals]), "sample")
+
+
+def as_rows(traj: Trajectory, signals: Sequence[str]) -> np.ndarray:
+    """Normalize a trajectory to a C-contiguous (T, len(signals)) float64 array."""
+    if isinstance(traj, np.ndarray) and traj.dtype.names is not None:
+        traj = {name: traj[name] for name in traj.dtype.names}
+    if isinstance(traj, Mapping):
+        return _rows_from_mapping(traj, signals)
+    try:
+        a = np.asarray(traj)
+    except ValueError as err:
+        msg = f"trajectory is not a rectangular array: {err}"
+        raise ValueError(msg) from None
+    if a.ndim == 1 and len(signals) == 1:
+        a = a[:, None]
+    if a.ndim != 2:
+        msg = f"a trajectory array must be 2-D (T, {len(signals)}) with columns {list(signals)}, got shape {a.shape}"
+        raise ValueError(msg)
+    if a.shape[1] != len(signals):
+        msg = f"trajectory has {a.shape[1]} columns but the monitor's signals are {list(signals)}"
+        raise ValueError(msg)
+    if a.shape[0] == 0:
+        msg = "empty trajectory: it needs at least one sample"
+        raise ValueError(msg)
+    return _numeric(a, "trajectory")
+
+
+def _rows_from_mapping(traj: Mapping, signals: Sequence[str]) -> np.ndarray:
+    missing = [s for s in signals if s not in traj]
+    if missing:
+        msg = f"trajectory is missing signals {missing}; expected {list(signals)}, got {list(traj)}"
+        raise KeyError(msg)
+    columns: List[np.ndarray] = []
+    for name in signals:
+        col = np.asarray(traj[name])
+        if col.ndim != 1:
+            msg = f"signal {name!r} must be 1-D, got shape {col.shape}"
+            raise ValueError(msg)
+        columns.append(_numeric(col, f"signal {name!r}"))
+    if not columns:  # a formula without signals: take the length from any column
+        if not traj:
+            msg = "cannot tell the trajectory length: the formula has no signals and the mapping is empty"
+            raise ValueError(msg)
+        length = len(np.asarray(next(iter(traj.values()))))
+        rows = np.zeros((length, 0))
+    else:
+        lengths = {len(c) for c in columns}
+        if len(lengths) != 1:
+            sizes = {name: len(c) for name, c in zip(signals, columns)}
+            msg = f"signals have different lengths: {sizes}"
+            raise ValueError(msg)
+        rows = np.stack(columns, axis=1)
+    if rows.shape[0] == 0:
+        msg = "empty trajectory: it needs at least one sample"
+        raise ValueError(msg)
+    return np.ascontiguousarray(rows, dtype=np.float64)
+
+
+def compile(formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf) -> Monitor:  # noqa: A001
+    """Compile a formula (text or Formula) into a Monitor.
+
+    signals: column order of array trajectories (default: order of first appearance).
+    boundary: "clip" (windows cut at the trace ends) or "pad" (trace extended with its
+    end samples).  until: "nonstrict" (the paper's [t, t']) or "strict" (RTAMT's
+    [t, t')).  rho_max: robustness of `true` and of empty windows (default inf).
+    """
+    return Monitor(formula, signals=signals, boundary=boundary, until=until, rho_max=rho_max)
