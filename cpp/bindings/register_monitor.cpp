@@ -54,7 +54,7 @@ Trace as_trace(const Rows& rows, int64_t n_columns) {
 class PyMonitor {
  public:
   PyMonitor(const std::vector<NodeTuple>& nodes, int n_columns, int boundary, bool strict_until, double rho_max)
-      : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max)) {}
+      : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max)), pool_(prog_) {}
 
   py::array_t<double> run(int what, const Rows& rows) {
     const Trace tr = as_trace(rows, prog_->n_columns);
@@ -62,8 +62,9 @@ class PyMonitor {
     double* dst = out.mutable_data();
     {
       py::gil_scoped_release nogil;
-      Evaluator ev(prog_);
-      ev.run(static_cast<Output>(what), tr, dst);
+      std::unique_ptr<Evaluator> ev = pool_.acquire();
+      ev->run(static_cast<Output>(what), tr, dst);  // on an exception the evaluator is dropped
+      pool_.release(std::move(ev));
     }
     return out;
   }
@@ -95,6 +96,7 @@ class PyMonitor {
 
  private:
   std::shared_ptr<const Program> prog_;
+  EvaluatorPool pool_;
 };
 
 class PyOnline {

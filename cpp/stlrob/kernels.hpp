@@ -125,24 +125,97 @@ void window_kernel(In x, int64_t cut, int64_t i0, int64_t i1, int64_t a, int64_t
   }
 }
 
+// Sliding min/max over a whole array, branch-free (van Herk 1992; Gil and Werman
+// 1993): with blocks of the window's width w, g is the running aggregate from each
+// block's start and h the one towards its end, so any window [j, j+w-1] is
+// agg(h[j], g[j+w-1]) -- three operations per element whatever w is.  Faster than the
+// wedge on unpredictable data (no branches); the online monitor keeps the wedge.
+//
+// Computes out[i] = agg of x over [i+a, i+b] (future, Dir = +1) or [i-b, i-a] (past,
+// Dir = -1) cut to [0, n-1], for i in [0, n-1]; an empty window gives `empty` (clip) or
+// the edge value (pad).  g and h are scratch arrays of n elements.
+template <Agg A>
+void sliding_window(const double* x, int64_t n, int64_t a, int64_t b, int Dir, Boundary boundary, double empty,
+                    double* out, double* g, double* h) {
+  const int64_t w = b - a + 1;
+  if (w <= 8 && n > 2 * b + 2) {
+    // Narrow windows: w passes over cache-sized chunks of the uncut middle beat three
+    // passes over memory; the ends (cut windows) go through the general path below.
+    const int64_t lo = Dir > 0 ? 0 : b, hi = Dir > 0 ? n - 1 - b : n - 1;  // uncut outputs
+    const int64_t first = Dir > 0 ? a : -b;  // offset of the window's first element
+    constexpr int64_t kChunk = 2048;
+    for (int64_t c0 = lo; c0 <= hi; c0 += kChunk) {
+      const int64_t c1 = std::min(hi, c0 + kChunk - 1);
+      double* o = out + c0;
+      const double* base = x + c0 + first;
+      for (int64_t i = 0; i <= c1 - c0; ++i) o[i] = base[i];
+      for (int64_t j = 1; j < w; ++j)
+        for (int64_t i = 0; i <= c1 - c0; ++i) o[i] = better<A>(o[i], base[i + j]);
+    }
+    // Cut windows at the two ends (at most b of them on each side), directly.
+    for (int side = 0; side < 2; ++side) {
+      const int64_t i0 = side == 0 ? 0 : hi + 1, i1 = side == 0 ? lo - 1 : n - 1;
+      for (int64_t i = i0; i <= i1; ++i) {
+        int64_t s = Dir > 0 ? i + a : i - b, e = Dir > 0 ? i + b : i - a;
+        s = std::max<int64_t>(s, 0);
+        e = std::min<int64_t>(e, n - 1);
+        if (s > e) {
+          out[i] = boundary == Boundary::Pad ? (Dir > 0 ? x[n - 1] : x[0]) : empty;
+          continue;
+        }
+        double m = x[s];
+        for (int64_t j = s + 1; j <= e; ++j) m = better<A>(m, x[j]);
+        out[i] = m;
+      }
+    }
+    return;
+  }
+  for (int64_t blk = 0; blk < n; blk += w) {
+    const int64_t end = std::min(blk + w, n);
+    g[blk] = x[blk];
+    for (int64_t j = blk + 1; j < end; ++j) g[j] = better<A>(g[j - 1], x[j]);
+    h[end - 1] = x[end - 1];
+    for (int64_t j = end - 2; j >= blk; --j) h[j] = better<A>(h[j + 1], x[j]);
+  }
+  // The window starting at j (possibly cut to [0, n-1]).
+  auto window = [&](int64_t j) {
+    const int64_t last = std::min(j + w - 1, n - 1);
+    if (j < 0) return g[last];  // cut at the start: inside the first block
+    if (last == j + w - 1) return better<A>(h[j], g[last]);
+    return (j / w == last / w) ? h[j] : better<A>(h[j], g[last]);
+  };
+  if (Dir > 0) {  // out[i] = window starting at i + a
+    const int64_t full = std::max<int64_t>(0, std::min(n, n - w + 1 - a));  // i + b <= n - 1
+    for (int64_t i = 0; i < full; ++i) out[i] = better<A>(h[i + a], g[i + b]);
+    for (int64_t i = full; i < n; ++i) {
+      if (i + a > n - 1) out[i] = boundary == Boundary::Pad ? x[n - 1] : empty;
+      else out[i] = window(i + a);
+    }
+  } else {  // out[i] = window starting at i - b
+    const int64_t head = std::min(n, b);  // i - b < 0: cut at the start
+    for (int64_t i = 0; i < head; ++i) {
+      if (i - a < 0) out[i] = boundary == Boundary::Pad ? x[0] : empty;
+      else out[i] = window(i - b);
+    }
+    for (int64_t i = head; i < n; ++i) out[i] = better<A>(h[i - b], g[i - a]);
+  }
+}
+
 // The unbounded until p U q over positions [i0, i1] with windows cut at `cut`:
-//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'])        (nonstrict)
-//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'-1])      (strict; an empty min is `empty_inner`)
+//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'])                       (nonstrict)
+//   u[j] = max_{j' in [j, cut]} min(q[j'], min p[j..j'-1]), q[j] alone at j' = j (strict)
 // by the backward recursion u[j] = min(p[j], max(q[j], u[j+1])) (nonstrict) or
-// u[j] = max(min(q[j], empty_inner), min(p[j], u[j+1])) (strict).  `carry` is u[i1+1] when
-// i1 < cut (the recursion resumes there); in pad mode u[cut] is the value of the
-// infinite constant tail.  Since is the same on the time-reversed view.
+// u[j] = max(q[j], min(p[j], u[j+1])) (strict).  `carry` is u[i1+1] when i1 < cut (the
+// recursion resumes there); in pad mode u[cut] is the value of the infinite constant
+// tail, which is min(p, q) resp. q at the cut.  Since is the same on the reversed view.
+// (The strict form's capped term min(q[j], rho_max) is added by the compiler.)
 template <class In, class Out>
-void until_kernel(In p, In q, int64_t cut, int64_t i0, int64_t i1, bool strict, Boundary boundary,
-                  double empty_inner, double carry, Out out) {
+void until_kernel(In p, In q, int64_t cut, int64_t i0, int64_t i1, bool strict, double carry, Out out) {
   if (i1 < i0) return;
   double u = carry;
   int64_t j = i1;
   if (i1 == cut) {
-    const double pc = p[cut], qc = q[cut];
-    if (!strict) u = std::min(qc, pc);
-    else if (boundary == Boundary::Pad) u = std::max(std::min(qc, empty_inner), std::min(pc, qc));
-    else u = std::min(qc, empty_inner);
+    u = strict ? q[cut] : std::min(q[cut], p[cut]);
     out[cut - i0] = u;
     --j;
   }
@@ -153,7 +226,7 @@ void until_kernel(In p, In q, int64_t cut, int64_t i0, int64_t i1, bool strict, 
     }
   } else {
     for (; j >= i0; --j) {
-      u = std::max(std::min(q[j], empty_inner), std::min(p[j], u));
+      u = std::max(q[j], std::min(p[j], u));
       out[j - i0] = u;
     }
   }

@@ -37,7 +37,7 @@ void plan_slots(const Program& prog, std::vector<int32_t>& slot, std::vector<int
     const int32_t kids[2] = {nd.lhs, nd.rhs == nd.lhs ? -1 : nd.rhs};  // Min(x, x) frees x once
     for (int32_t c : kids)
       if (c >= 0 && last_use[c] == k) free_slots.push_back(slot[c]);
-    if (last_use[k] < 0) free_slots.push_back(slot[k]);  // unused result (cannot happen for CSE'd programs)
+    if (last_use[k] < 0) free_slots.push_back(slot[k]);  // a predicate kept only for its NaN check
   }
 }
 
@@ -51,84 +51,195 @@ int64_t first_nan(const double* x, int64_t n) {
 
 Evaluator::Evaluator(std::shared_ptr<const Program> program) : prog_(std::move(program)) {
   plan_slots(*prog_, slot_, last_use_);
+  for (int32_t s : slot_) n_slots_ = std::max(n_slots_, s + 1);
+  // Signal nodes read only by predicates with a constant are never copied out.
+  const int32_t n = static_cast<int32_t>(prog_->nodes.size());
+  lazy_.assign(n, 0);
+  std::vector<uint8_t> other_use(n, 0);
+  for (int32_t k = 0; k < n; ++k) {
+    const Node& nd = prog_->nodes[k];
+    const bool fusable = is_pointwise(nd.op) && is_binary(nd.op) && nd.lhs != nd.rhs &&
+                         (prog_->nodes[nd.lhs].op == Op::Const || prog_->nodes[nd.rhs].op == Op::Const);
+    for (int32_t c : {nd.lhs, nd.rhs})
+      if (c >= 0 && !fusable) other_use[c] = 1;
+  }
+  for (int32_t k = 0; k + 1 < n; ++k) lazy_[k] = prog_->nodes[k].op == Op::Signal && !other_use[k];
+  buffers_.resize(n_slots_);
+  capacity_.assign(n_slots_, 0);
   if (prog_->has_past) mirror_ = std::make_shared<const Program>(prog_->mirrored());
 }
 
-const std::vector<double>& Evaluator::evaluate(const Trace& trace) {
+double* Evaluator::scratch(int32_t which, int64_t size) {
+  if (scratch_cap_[which] < size) {
+    scratch_[which].reset(new double[size]);
+    scratch_cap_[which] = size;
+  }
+  return scratch_[which].get();
+}
+
+double* Evaluator::buffer(int32_t slot, int64_t size) {
+  if (capacity_[slot] < size) {
+    buffers_[slot].reset(new double[size]);  // default-initialized: no memset
+    capacity_[slot] = size;
+  }
+  return buffers_[slot].get();
+}
+
+std::unique_ptr<Evaluator> EvaluatorPool::acquire() {
+  {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (!free_.empty()) {
+      std::unique_ptr<Evaluator> ev = std::move(free_.back());
+      free_.pop_back();
+      return ev;
+    }
+  }
+  return std::make_unique<Evaluator>(prog_);
+}
+
+void EvaluatorPool::release(std::unique_ptr<Evaluator> ev) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  if (free_.size() < 4) free_.push_back(std::move(ev));
+}
+
+// out[i] = op(c, x[i]) (const_left) or op(x[i], c) for a strided column x; returns the
+// first index whose result is NaN, or -1.
+template <class F>
+int64_t fused_column(const double* col, int64_t stride, int64_t n, double* out, F op) {
+  bool bad = false;
+  for (int64_t r = 0; r < n; ++r) {
+    const double v = op(col[r * stride]);
+    out[r] = v;
+    bad |= v != v;
+  }
+  return bad ? first_nan(out, n) : -1;
+}
+
+const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
   const Program& prog = *prog_;
   const std::vector<int32_t>& slot = slot_;
   const int64_t T = trace.rows, P = prog.pad_front, M = T + P + prog.pad_back;
   const Options& opt = prog.options;
   const int32_t n = static_cast<int32_t>(prog.nodes.size());
-  int32_t n_slots = 0;
-  for (int32_t s : slot) n_slots = std::max(n_slots, s + 1);
-  if (static_cast<int32_t>(buffers_.size()) < n_slots) buffers_.resize(n_slots);
+  double* g = scratch(0, M);
+  double* h = scratch(1, M);
+  // Constants stay scalars for pointwise consumers; others get them filled in.
+  auto is_const = [&](int32_t c) { return prog.nodes[c].op == Op::Const; };
+  auto filled = [&](int32_t c) {
+    double* buf = buffers_[slot[c]].get();
+    if (is_const(c)) std::fill_n(buf, M, prog.nodes[c].value);
+    return buf;
+  };
   for (int32_t k = 0; k < n; ++k) {
     const Node& nd = prog.nodes[k];
-    std::vector<double>& buf = buffers_[slot[k]];
-    buf.resize(M);
-    double* out = buf.data();
-    const double* x = nd.lhs >= 0 ? buffers_[slot[nd.lhs]].data() : nullptr;
-    const double* y = nd.rhs >= 0 ? buffers_[slot[nd.rhs]].data() : nullptr;
+    if (lazy_[k]) continue;  // a column read directly by its consumers
+    double* out = (k == n - 1 && root_out != nullptr) ? root_out : buffer(slot[k], M);
     Arr o(out, M);
-    switch (nd.op) {
-      case Op::Signal: {
-        const double* col = trace.data + nd.column;
-        for (int64_t i = 0; i < M; ++i) {
-          const int64_t r = std::clamp<int64_t>(i - P, 0, T - 1);
-          const double v = col[r * trace.cols];
-          if (std::isnan(v)) throw NanError(k, r);
-          out[i] = v;
+    if (is_pointwise(nd.op) && is_binary(nd.op) && (is_const(nd.lhs) || is_const(nd.rhs))) {
+      const bool left = is_const(nd.lhs);
+      const double c = prog.nodes[left ? nd.lhs : nd.rhs].value;
+      const int32_t xi = left ? nd.rhs : nd.lhs;
+      if (lazy_[xi]) {  // a predicate on a column: one pass over the trace
+        const double* col = trace.data + prog.nodes[xi].column;
+        const int64_t st = trace.cols;
+        double* dst = out + P;
+        int64_t bad = -1;
+        switch (nd.op) {
+          case Op::Add: bad = fused_column(col, st, T, dst, [c](double v) { return v + c; }); break;
+          case Op::Sub:
+            bad = left ? fused_column(col, st, T, dst, [c](double v) { return c - v; })
+                       : fused_column(col, st, T, dst, [c](double v) { return v - c; });
+            break;
+          case Op::Mul: bad = fused_column(col, st, T, dst, [c](double v) { return v * c; }); break;
+          case Op::Div:
+            bad = left ? fused_column(col, st, T, dst, [c](double v) { return c / v; })
+                       : fused_column(col, st, T, dst, [c](double v) { return v / c; });
+            break;
+          case Op::Min: bad = fused_column(col, st, T, dst, [c](double v) { return std::min(v, c); }); break;
+          default: bad = fused_column(col, st, T, dst, [c](double v) { return std::max(v, c); });
         }
-        break;
+        if (bad >= 0) throw NanError(std::isnan(col[bad * st]) ? xi : k, bad);
+        std::fill_n(out, P, out[P]);
+        std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
+        continue;
       }
-      case Op::Const: o.setConstant(nd.value); break;
-      case Op::Add: o = CArr(x, M) + CArr(y, M); break;
-      case Op::Sub: o = CArr(x, M) - CArr(y, M); break;
-      case Op::Mul: o = CArr(x, M) * CArr(y, M); break;
-      case Op::Div: o = CArr(x, M) / CArr(y, M); break;
-      case Op::Neg: o = -CArr(x, M); break;
-      case Op::Abs: o = CArr(x, M).abs(); break;
-      case Op::Min: o = CArr(x, M).min(CArr(y, M)); break;
-      case Op::Max: o = CArr(x, M).max(CArr(y, M)); break;
-      case Op::Future:
-      case Op::Past: {
-        const double empty = nd.value;  // the value of an empty window
-        if (nd.op == Op::Future) {
-          View<1, const double> in{x};
-          View<1, double> dst{out};
-          if (nd.agg == Agg::Min) window_kernel<Agg::Min>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
-          else window_kernel<Agg::Max>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
-        } else {
-          View<-1, const double> in{x + (M - 1)};
-          View<-1, double> dst{out + (M - 1)};
-          if (nd.agg == Agg::Min) window_kernel<Agg::Min>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
-          else window_kernel<Agg::Max>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
+      CArr x(filled(xi), M);
+      switch (nd.op) {
+        case Op::Add: o = x + c; break;
+        case Op::Sub: if (left) o = c - x; else o = x - c; break;
+        case Op::Mul: o = x * c; break;
+        case Op::Div: if (left) o = c / x; else o = x / c; break;
+        case Op::Min: o = x.min(c); break;
+        default: o = x.max(c);
+      }
+    } else {
+      const double* x = nd.lhs >= 0 ? filled(nd.lhs) : nullptr;
+      const double* y = nd.rhs >= 0 ? filled(nd.rhs) : nullptr;
+      switch (nd.op) {
+        case Op::Signal: {
+          const double* col = trace.data + nd.column;
+          const int64_t stride = trace.cols;
+          const int64_t bad = fused_column(col, stride, T, out + P, [](double v) { return v; });
+          if (bad >= 0) throw NanError(k, bad);
+          std::fill_n(out, P, out[P]);
+          std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
+          break;
         }
-        break;
+        case Op::Const: break;  // filled in when a consumer needs the buffer
+        case Op::Add: o = CArr(x, M) + CArr(y, M); break;
+        case Op::Sub: o = CArr(x, M) - CArr(y, M); break;
+        case Op::Mul: o = CArr(x, M) * CArr(y, M); break;
+        case Op::Div: o = CArr(x, M) / CArr(y, M); break;
+        case Op::Neg: o = -CArr(x, M); break;
+        case Op::Abs: o = CArr(x, M).abs(); break;
+        case Op::Min: o = CArr(x, M).min(CArr(y, M)); break;
+        case Op::Max: o = CArr(x, M).max(CArr(y, M)); break;
+        case Op::Future:
+        case Op::Past: {
+          const double empty = nd.value;  // the value of an empty window
+          const int dir = nd.op == Op::Future ? 1 : -1;
+          if (nd.hi != kInf && nd.hi > nd.lo) {
+            if (nd.agg == Agg::Min) sliding_window<Agg::Min>(x, M, nd.lo, nd.hi, dir, opt.boundary, empty, out, g, h);
+            else sliding_window<Agg::Max>(x, M, nd.lo, nd.hi, dir, opt.boundary, empty, out, g, h);
+          } else if (dir > 0) {  // a shift or an unbounded window
+            View<1, const double> in{x};
+            View<1, double> dst{out};
+            if (nd.agg == Agg::Min) window_kernel<Agg::Min>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
+            else window_kernel<Agg::Max>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
+          } else {
+            View<-1, const double> in{x + (M - 1)};
+            View<-1, double> dst{out + (M - 1)};
+            if (nd.agg == Agg::Min) window_kernel<Agg::Min>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
+            else window_kernel<Agg::Max>(in, M - 1, 0, M - 1, nd.lo, nd.hi, opt.boundary, empty, dst, wedge_);
+          }
+          break;
+        }
+        case Op::UntilInf:
+          until_kernel(View<1, const double>{x}, View<1, const double>{y}, M - 1, 0, M - 1, opt.strict_until, 0.0,
+                       View<1, double>{out});
+          break;
+        case Op::SinceInf:
+          until_kernel(View<-1, const double>{x + (M - 1)}, View<-1, const double>{y + (M - 1)}, M - 1, 0, M - 1,
+                       opt.strict_until, 0.0, View<-1, double>{out + (M - 1)});
+          break;
       }
-      case Op::UntilInf:
-        until_kernel(View<1, const double>{x}, View<1, const double>{y}, M - 1, 0, M - 1, opt.strict_until,
-                     opt.boundary, nd.value, 0.0, View<1, double>{out});
-        break;
-      case Op::SinceInf:
-        until_kernel(View<-1, const double>{x + (M - 1)}, View<-1, const double>{y + (M - 1)}, M - 1, 0, M - 1,
-                     opt.strict_until, opt.boundary, nd.value, 0.0, View<-1, double>{out + (M - 1)});
-        break;
     }
     if (nd.op == Op::Add || nd.op == Op::Sub || nd.op == Op::Mul || nd.op == Op::Div) {
-      if (o.isNaN().any()) {
-        throw NanError(k, std::clamp<int64_t>(first_nan(out, M) - P, 0, T - 1));
-      }
+      if (o.isNaN().any()) throw NanError(k, std::clamp<int64_t>(first_nan(out, M) - P, 0, T - 1));
     }
   }
-  return buffers_[slot[n - 1]];
+  if (root_out != nullptr && is_const(n - 1)) std::fill_n(root_out, M, prog.nodes[n - 1].value);
+  return root_out != nullptr ? root_out : filled(n - 1);
 }
 
 void Evaluator::signal(const Trace& trace, double* out) {
   if (trace.rows <= 0) throw std::invalid_argument("empty trajectory");
-  const std::vector<double>& root = evaluate(trace);
-  std::copy_n(root.data() + prog_->pad_front, trace.rows, out);
+  if (prog_->pad_front == 0 && prog_->pad_back == 0) {
+    evaluate(trace, out);  // the root writes straight into out
+    return;
+  }
+  const double* root = evaluate(trace);
+  std::copy_n(root + prog_->pad_front, trace.rows, out);
 }
 
 void Evaluator::suffix(const Trace& trace, double* out) {
@@ -146,9 +257,11 @@ void Evaluator::suffix(const Trace& trace, double* out) {
 void Evaluator::prefix(const Trace& trace, double* out) {
   if (trace.rows <= 0) throw std::invalid_argument("empty trajectory");
   if (!prog_->has_future) {
-    // Without future operators rho(s_0..s_t, 0, phi) only sees s_0.
+    // Without future operators rho(s_0..s_t, 0, phi) only sees s_0 (the whole trace is
+    // still evaluated once, so that a NaN anywhere is reported).
+    evaluate(trace);
     Trace first{trace.data, 1, trace.cols};
-    const std::vector<double>& root = evaluate(first);
+    const double* root = evaluate(first);
     std::fill_n(out, trace.rows, root[prog_->pad_front]);
     return;
   }

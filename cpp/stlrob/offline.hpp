@@ -4,6 +4,7 @@
 
 #include <cstdint>
 #include <memory>
+#include <mutex>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -46,12 +47,35 @@ class Evaluator {
 
  private:
   // Evaluate every node of `prog` over the (padded) trace; returns the root's buffer.
-  const std::vector<double>& evaluate(const Trace& trace);
+  // Evaluate every node over the (padded) trace; returns the root's values.  With
+  // root_out (only when there is no padding) the root is written there.
+  const double* evaluate(const Trace& trace, double* root_out = nullptr);
+  double* buffer(int32_t slot, int64_t size);  // uninitialized, reused between calls
+  double* scratch(int32_t which, int64_t size);
   std::shared_ptr<const Program> prog_;
   std::shared_ptr<const Program> mirror_;  // for suffixes of formulas with past operators
-  std::vector<std::vector<double>> buffers_;
+  std::vector<std::unique_ptr<double[]>> buffers_;
+  std::vector<int64_t> capacity_;
+  std::unique_ptr<double[]> scratch_[2];
+  int64_t scratch_cap_[2] = {0, 0};
   std::vector<int32_t> slot_, last_use_;
+  std::vector<uint8_t> lazy_;
+  int32_t n_slots_ = 0;
   MonoWedge wedge_;
+};
+
+// A small pool of Evaluators shared by the callers of one program (thread-safe), so
+// that repeated calls reuse warm buffers instead of faulting in fresh pages.
+class EvaluatorPool {
+ public:
+  explicit EvaluatorPool(std::shared_ptr<const Program> program) : prog_(std::move(program)) {}
+  std::unique_ptr<Evaluator> acquire();
+  void release(std::unique_ptr<Evaluator> ev);
+
+ private:
+  std::shared_ptr<const Program> prog_;
+  std::mutex mutex_;
+  std::vector<std::unique_ptr<Evaluator>> free_;
 };
 
 // Batch evaluation: `rows` concatenated trajectories with `lengths` (summing to the row

@@ -92,6 +92,13 @@ OnlineMonitor::OnlineMonitor(std::shared_ptr<const Program> program, Anchor anch
         need(nd.rhs, L, U, r);
     }
   }
+  expression_.assign(n, 0);  // arithmetic over signals: pointwise in the current sample
+  for (int32_t k = 0; k < n; ++k) {
+    const Node& nd = prog.nodes[k];
+    const bool arith = nd.op == Op::Signal || nd.op == Op::Const || nd.op == Op::Add || nd.op == Op::Sub ||
+                       nd.op == Op::Mul || nd.op == Op::Div || nd.op == Op::Neg || nd.op == Op::Abs;
+    expression_[k] = arith && (nd.lhs < 0 || expression_[nd.lhs]) && (nd.rhs < 0 || expression_[nd.rhs]);
+  }
   mode_.assign(n, Mode::Finite);
   for (int32_t k = 0; k < n; ++k) {
     if (prog.horizon[k] < kUnbounded) continue;
@@ -138,6 +145,11 @@ void OnlineMonitor::range(int32_t k, int64_t t, int64_t& lo, int64_t& hi) const 
   const int64_t R = t + E_;
   const bool start = anchor_ == Anchor::Start;
   hi = start ? std::min(R, U_[k]) : R;
+  if (expression_[k]) {  // predicates see every sample, so that a NaN anywhere is reported
+    lo = t;
+    hi = R;
+    return;
+  }
   switch (mode_[k]) {
     case Mode::Finite:
       lo = clamp0(t - prog_->horizon[k]);
@@ -172,12 +184,8 @@ void OnlineMonitor::step(int64_t row) {
     lo_[k] = lo;
     hi_[k] = hi;
     if (lo > hi) continue;
-    try {
-      if (mode_[k] == Mode::Acc) compute_acc(k, hi);
-      else compute(k, lo, hi, row);
-    } catch (const std::logic_error& err) {
-      throw std::logic_error(std::string(err.what()) + " in node " + std::to_string(k) + " at step " + std::to_string(t_));
-    }
+    if (mode_[k] == Mode::Acc) compute_acc(k, hi);
+    else compute(k, lo, hi, row);
   }
   trim();
 }
@@ -256,12 +264,12 @@ void OnlineMonitor::compute(int32_t k, int64_t lo, int64_t hi, int64_t row) {
     }
     case Op::UntilInf:
       until_kernel(X->fwd(lo), Y->fwd(lo), R_ - lo, 0, n - 1,
-                   opt.strict_until, opt.boundary, nd.value, 0.0, View<1, double>{o});
+                   opt.strict_until, 0.0, View<1, double>{o});
       return;
     case Op::SinceInf: {
       const double carry = lo > 0 ? out.at(lo - 1) : 0.0;
       until_kernel(X->rev(hi), Y->rev(hi), hi, 0, n - 1,
-                   opt.strict_until, opt.boundary, nd.value, carry, View<-1, double>{out.ptr(hi)});
+                   opt.strict_until, carry, View<-1, double>{out.ptr(hi)});
       return;
     }
   }
@@ -311,12 +319,11 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
   const Buf& Pb = buf_[nd.lhs];
   const Buf& Qb = buf_[nd.rhs];
   const bool strict = opt.strict_until;
-  const double rho = nd.value;  // the strict form's empty inner min
   const int64_t s = std::min({settled(nd.lhs), settled(nd.rhs), R});
   // One step of the recursion for tau at position j, with pm = min p[tau..j-1] (has_pm).
   auto term = [&](int64_t tau, int64_t j, double pm, bool has_pm) {
     const double q = Qb.at(j), p = Pb.at(j);
-    if (strict) return has_pm ? std::min(q, pm) : std::min(q, rho);
+    if (strict) return has_pm ? std::min(q, pm) : q;
     return has_pm ? std::min(q, std::min(pm, p)) : std::min(q, p);
   };
   for (int64_t j = std::max(acc.consumed + 1, L); j <= s; ++j) {
@@ -343,8 +350,6 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
       pm = (has_pm && j > tau) ? std::min(pm, Pb.at(j)) : Pb.at(j);
       has_pm = true;
     }
-    if (strict && opt.boundary == Boundary::Pad)  // the constant tail after R
-      best = std::max(best, std::min(Qb.at(R), pm));
     *out.ptr(tau) = best;
   }
 }

@@ -71,6 +71,7 @@ class OnlineMonitor {
   std::vector<Mode> mode_;
   std::vector<int64_t> L_, U_, r_;  // demand: [L, U] (Start) or [t - r, ...] (Newest)
   std::vector<uint8_t> recursion_;  // Past-unbounded and SinceInf: resume from own value
+  std::vector<uint8_t> expression_;  // arithmetic over signals (computed on every sample)
   std::vector<Buf> buf_;
   std::vector<Acc> acc_;
   std::vector<double> sample_, scratch_;

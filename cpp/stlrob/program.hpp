@@ -11,6 +11,7 @@
 //               Past(agg, a, b):    agg over [t-b, t-a]      (H is min, O is max)
 //               (an empty window, at the clipped ends, is `value`: +-rho_max for G/F/H/O)
 //   recursions  UntilInf(p, q):  p U[0,inf] q      SinceInf(p, q):  p S[0,inf] q
+//               (strict form: the term t' = t is q itself; see until_kernel)
 //
 // Bounded until is lowered exactly (see docs/engine.md) to
 //   p U[a,b] q  ==  F[a,a]( H[1,a] p  &  (p U q)  &  F[0,b-a] q )
@@ -41,8 +42,7 @@ struct Node {
   Op op = Op::Const;
   int32_t lhs = -1, rhs = -1;   // children (node indices), -1 when absent
   int32_t column = -1;          // Signal: column of the trace
-  double value = 0.0;           // Const: the value; Future / Past: value of an empty window;
-                                // UntilInf / SinceInf: the strict form's empty inner min
+  double value = 0.0;           // Const: the value; Future / Past: value of an empty window
   Agg agg = Agg::Min;           // Future / Past windows
   int64_t lo = 0, hi = kInf;    // Future / Past: window [lo, hi]; hi == kInf is unbounded
 };

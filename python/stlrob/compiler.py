@@ -37,6 +37,7 @@ class _Builder:
         self.columns, self.rho_max, self.strict = columns, rho_max, strict
         self.nodes: List[NodeTuple] = []
         self.labels: List[str] = []
+        self.predicates: List[int] = []
         self._index: Dict[tuple, int] = {}
 
     def add(self, op, lhs=-1, rhs=-1, column=-1, value=0.0, agg=AGG_MIN, lo=0, hi=INF, label="") -> int:
@@ -61,6 +62,11 @@ class _Builder:
         msg = f"not an expression: {e!r}"
         raise TypeError(msg)
 
+    def neg(self, child: int) -> int:
+        """Negation; --x is x exactly in IEEE arithmetic, so double negations vanish."""
+        op, grandchild = self.nodes[child][0], self.nodes[child][1]
+        return grandchild if op == NEG else self.add(NEG, child)
+
     def window(self, op, agg, child, lo, hi, empty=None) -> int:
         """Sliding min/max; `empty` is the value of an empty window (default -+rho_max)."""
         if empty is None:
@@ -73,19 +79,21 @@ class _Builder:
         if isinstance(f, ast.Compare):
             left, right = self.expr(f.left), self.expr(f.right)
             a, b = (right, left) if f.op in ("<", "<=") else (left, right)
-            return self.add(SUB, a, b, label=f"predicate {str(f)!r}")
+            k = self.add(SUB, a, b, label=f"predicate {str(f)!r}")
+            self.predicates.append(k)
+            return k
         if isinstance(f, ast.Not):
-            return self.add(NEG, self.formula(f.arg))
+            return self.neg(self.formula(f.arg))
         if isinstance(f, (ast.And, ast.Or, ast.Implies, ast.Iff)):
             left, right = self.formula(f.left), self.formula(f.right)
             if isinstance(f, ast.And):
                 return self.add(MIN, left, right)
             if isinstance(f, ast.Or):
                 return self.add(MAX, left, right)
-            forward = self.add(MAX, self.add(NEG, left), right)
+            forward = self.add(MAX, self.neg(left), right)
             if isinstance(f, ast.Implies):
                 return forward
-            return self.add(MIN, forward, self.add(MAX, left, self.add(NEG, right)))
+            return self.add(MIN, forward, self.add(MAX, left, self.neg(right)))
         if isinstance(f, ast._UnaryTemporal):
             op = FUTURE if isinstance(f, (ast.Always, ast.Eventually)) else PAST
             agg = AGG_MIN if isinstance(f, (ast.Always, ast.Historically)) else AGG_MAX
@@ -101,24 +109,22 @@ class _Builder:
         future = isinstance(f, ast.Until)
         same, other = (FUTURE, PAST) if future else (PAST, FUTURE)
 
-        def unbounded(empty_inner):
-            # UntilInf / SinceInf; `value` is what the strict form's empty inner min
-            # contributes (rho_max for the term t' = t; +inf once a guard precedes it).
-            return self.add(UNTIL_INF if future else SINCE_INF, p, q, value=empty_inner)
-
+        # Strict form: the C++ recursion takes the term t' = t as q itself (as when a
+        # guard precedes it); the capped term min(q, rho_max) of a == 0 is added here.
+        core = self.add(UNTIL_INF if future else SINCE_INF, p, q)
         if not self.strict:
-            core = unbounded(self.rho_max)
             if b is not None:  # the window on q, [0, b-a] after the shift by a
                 core = self.add(MIN, core, self.window(same, AGG_MAX, q, 0, b - a))
         elif b is None:
-            core = unbounded(self.rho_max if a == 0 else math.inf)
+            if a == 0:
+                later = self.add(MIN, p, self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf))
+                core = self.add(MAX, self.add(MIN, q, self.add(CONST, value=self.rho_max)), later)
         else:
-            # Strict: the term t' = t has an empty inner min (rho_max, or nothing when
-            # a guard precedes it); for the later terms the inner min is non-increasing,
-            # so the window identity applies to them.
+            # The later terms have a non-increasing inner min, so the window identity
+            # applies to them.
             now = q if a > 0 else self.add(MIN, q, self.add(CONST, value=self.rho_max))
             if b > a:
-                later = self.window(same, AGG_MAX, unbounded(math.inf), 1, 1, empty=-math.inf)
+                later = self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf)
                 later = self.add(MIN, p, self.add(MIN, later, self.window(same, AGG_MAX, q, 1, b - a)))
                 now = self.add(MAX, now, later)
             core = now
@@ -132,8 +138,9 @@ class _Builder:
 def lower(formula: ast.Formula, columns: Sequence[str], rho_max: float, strict: bool = False) -> Lowered:
     builder = _Builder({name: i for i, name in enumerate(columns)}, rho_max, strict)
     root = builder.formula(formula)
-    # Keep only the nodes the root uses, in order (children before parents, root last).
-    used = {root}
+    # Keep the nodes the root uses, in order (children before parents, root last), and
+    # every predicate: a NaN in any of them is an error even where it cannot matter.
+    used = {root, *builder.predicates}
     for k in range(root, -1, -1):
         if k in used:
             used.update(c for c in builder.nodes[k][1:3] if c >= 0)
