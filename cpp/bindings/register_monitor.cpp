@@ -110,6 +110,7 @@ class PyOnline {
   void reset() { mon_.reset(); }
   int64_t steps() const { return mon_.steps(); }
   int64_t memory() const { return mon_.memory(); }
+  int64_t work() const { return mon_.work(); }
 
  private:
   OnlineMonitor mon_;
@@ -143,7 +144,8 @@ void register_monitor(py::module_& m) {
       .def("push", &PyOnline::push, py::arg("sample"))
       .def("reset", &PyOnline::reset)
       .def_property_readonly("steps", &PyOnline::steps)
-      .def_property_readonly("memory", &PyOnline::memory);
+      .def_property_readonly("memory", &PyOnline::memory)
+      .def_property_readonly("work", &PyOnline::work);
 
   m.attr("hardware_threads") = static_cast<int>(std::thread::hardware_concurrency());
 }

@@ -101,9 +101,12 @@ OnlineMonitor::OnlineMonitor(std::shared_ptr<const Program> program, Anchor anch
   }
   mode_.assign(n, Mode::Finite);
   for (int32_t k = 0; k < n; ++k) {
-    if (prog.horizon[k] < kUnbounded) continue;
+    // Future windows asked for a fixed set of positions keep running aggregates; other
+    // nodes of unbounded horizon recompute the positions asked for.
+    const Node& nd = prog.nodes[k];
     const bool bounded_demand = anchor_ == Anchor::Start && U_[k] < kUnbounded;
-    mode_[k] = bounded_demand && unbounded_future(prog.nodes[k]) ? Mode::Acc : Mode::Range;
+    if (bounded_demand && (nd.op == Op::Future || nd.op == Op::UntilInf)) mode_[k] = Mode::Acc;
+    else if (prog.horizon[k] >= kUnbounded) mode_[k] = Mode::Range;
   }
   buf_.resize(n);
   acc_.resize(n);
@@ -127,6 +130,7 @@ void OnlineMonitor::reset() {
   }
   t_ = R_ = -1;
   n_real_ = 0;
+  work_ = 0;
 }
 
 int64_t OnlineMonitor::memory() const {
@@ -137,8 +141,11 @@ int64_t OnlineMonitor::memory() const {
 }
 
 int64_t OnlineMonitor::settled(int32_t k) const {
-  if (mode_[k] != Mode::Finite) return -1;
-  return t_ - prog_->horizon[k];
+  const Node& nd = prog_->nodes[k];
+  if (mode_[k] == Mode::Finite) return t_ - prog_->horizon[k];
+  if (mode_[k] == Mode::Acc && nd.op == Op::Future && nd.hi != kInf)  // windows folded up to `consumed`
+    return std::min(U_[k], acc_[k].consumed - nd.hi);
+  return -1;
 }
 
 void OnlineMonitor::range(int32_t k, int64_t t, int64_t& lo, int64_t& hi) const {
@@ -184,10 +191,19 @@ void OnlineMonitor::step(int64_t row) {
     lo_[k] = lo;
     hi_[k] = hi;
     if (lo > hi) continue;
-    if (mode_[k] == Mode::Acc) compute_acc(k, hi);
-    else compute(k, lo, hi, row);
+    if (mode_[k] == Mode::Acc) {
+      compute_acc(k, hi);
+      continue;
+    }
+    compute(k, lo, hi, row);
+    const Node& nd = prog_->nodes[k];
+    work_ += hi - lo + 1;  // positions written, plus those a window reads
+    if (nd.op == Op::Future) work_ += (nd.hi == kInf ? R_ : std::min(R_, hi + nd.hi)) - (lo + nd.lo) + 1;
+    if (nd.op == Op::Past && nd.hi != kInf) work_ += (hi - nd.lo) - std::max<int64_t>(0, lo - nd.hi) + 1;
   }
-  trim();
+  // What parents read only moves forward, so trimming now and then keeps memory bounded
+  // (by the horizon plus this period) at a fraction of the cost of trimming every step.
+  if ((t_ & 63) == 63) trim();
 }
 
 void OnlineMonitor::compute(int32_t k, int64_t lo, int64_t hi, int64_t row) {
@@ -282,34 +298,40 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
   const int64_t L = L_[k], R = R_;
   Buf& out = buf_[k];
   out.cover(L, hi);
-  if (nd.op == Op::Future) {  // agg over [tau + a, R] for tau in [L, hi]
+  if (nd.op == Op::Future) {  // agg over [tau + a, tau + b] cut at R, for tau in [L, hi]
     const Buf& X = buf_[nd.lhs];
     const bool mx = nd.agg == Agg::Max;
     auto agg = [mx](double u, double v) { return mx ? std::max(u, v) : std::min(u, v); };
+    const int64_t b = nd.hi == kInf ? kUnbounded : nd.hi;
     const int64_t s = std::min(settled(nd.lhs), R);
-    for (int64_t p = std::max(acc.consumed + 1, L + nd.lo); p <= s; ++p) {  // fold newly final values
+    if (acc.consumed >= sat_add(U_[k], b)) {  // every window is complete: nothing to read
+      acc.consumed = std::max(acc.consumed, s);
+      return;
+    }
+    for (int64_t p = std::max(acc.consumed + 1, L + nd.lo); p <= s; ++p) {  // fold final values
       const double x = X.at(p);
-      for (int64_t tau = L; tau <= std::min(U_[k], p - nd.lo); ++tau) {
+      const int64_t tau0 = std::max(L, b >= kUnbounded ? L : p - b), tau1 = std::min(U_[k], p - nd.lo);
+      for (int64_t tau = tau0; tau <= tau1; ++tau) {
         const int64_t i = tau - L;
         acc.best[i] = acc.has[i] ? agg(acc.best[i], x) : x;
         acc.has[i] = 1;
       }
+      work_ += std::max<int64_t>(0, tau1 - tau0 + 1);
     }
     acc.consumed = std::max(acc.consumed, s);
-    // Suffix aggregates of the child's not-yet-final values (s, R].
-    const int64_t f0 = std::max(s + 1, L + nd.lo);
-    scratch_.resize(std::max<int64_t>(R - f0 + 1, 0));
-    for (int64_t j = R; j >= f0; --j)
-      scratch_[j - f0] = j == R ? X.at(j) : agg(X.at(j), scratch_[j + 1 - f0]);
     for (int64_t tau = L; tau <= hi; ++tau) {
-      const int64_t i = tau - L, w0 = tau + nd.lo;
+      const int64_t i = tau - L, w0 = tau + nd.lo, w1 = std::min(sat_add(tau, b), R);
       double v;
       if (w0 > R) {
         v = opt.boundary == Boundary::Pad ? X.at(R) : nd.value;
-      } else {
-        const int64_t j = std::max(w0, f0);
-        if (acc.has[i]) v = j <= R ? agg(acc.best[i], scratch_[j - f0]) : acc.best[i];
-        else v = scratch_[j - f0];
+      } else {  // the folded part, then the not-yet-final values in the window
+        bool has = acc.has[i];
+        v = acc.best[i];
+        for (int64_t j = std::max(w0, s + 1); j <= w1; ++j) {
+          v = has ? agg(v, X.at(j)) : X.at(j);
+          has = true;
+        }
+        work_ += std::max<int64_t>(0, w1 - std::max(w0, s + 1) + 1);
       }
       *out.ptr(tau) = v;
     }
@@ -335,6 +357,7 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
       acc.has[i] = 1;
       acc.pmin[i] = has_pm ? std::min(acc.pmin[i], Pb.at(j)) : Pb.at(j);
     }
+    work_ += std::max<int64_t>(0, std::min(U_[k], j) - L + 1);
   }
   acc.consumed = std::max(acc.consumed, s);
   for (int64_t tau = L; tau <= hi; ++tau) {
@@ -343,6 +366,7 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
     double best = acc.best[i];
     bool has_pm = acc.consumed >= tau;
     double pm = acc.pmin[i];
+    work_ += std::max<int64_t>(0, R - std::max(tau, s + 1) + 1);
     for (int64_t j = std::max(tau, s + 1); j <= R; ++j) {
       const double tm = term(tau, j, pm, has_pm && j > tau);
       best = has ? std::max(best, tm) : tm;

@@ -34,6 +34,8 @@ class OnlineMonitor {
   int64_t steps() const { return n_real_; }
   // Doubles held in node buffers and accumulators (for memory-bound tests).
   int64_t memory() const;
+  // Node positions computed since the last reset: the work done (for complexity tests).
+  int64_t work() const { return work_; }
 
  private:
   enum class Mode { Finite, Acc, Range };
@@ -77,7 +79,7 @@ class OnlineMonitor {
   std::vector<double> sample_, scratch_;
   std::vector<int64_t> lo_, hi_;  // range computed at this step
   std::vector<int64_t> scratch_keep_;
-  int64_t t_ = -1, R_ = -1, n_real_ = 0, P_ = 0, E_ = 0;
+  int64_t t_ = -1, R_ = -1, n_real_ = 0, P_ = 0, E_ = 0, work_ = 0;
   MonoWedge wedge_;
 };
 

@@ -30,7 +30,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from .tasks import Task, get_task, reference_robustness
+from .tasks import Task, get_task
 
 __all__ = [
     "Knobs",
@@ -391,23 +391,10 @@ def rollout(env, controller: Controller, seed: Optional[int] = None, episode_ind
     }
 
 
-def _engine() -> str:
-    """``"stlrob"`` when the engine is importable and provides ``compile``, else
-    ``"reference"`` (the closed-form evaluator in :mod:`sdt.tasks`)."""
-    try:
-        import stlrob
-    except ImportError:
-        return "reference"
-    return "stlrob" if hasattr(stlrob, "compile") else "reference"
-
-
-def _robustness(task: Task, signals: Dict[str, np.ndarray], engine: str) -> float:
-    if engine == "reference":
-        return reference_robustness(task, signals)
+def _robustness(task: Task, signals: Dict[str, np.ndarray]) -> float:
     import stlrob
 
-    value = np.asarray(stlrob.compile(task.spec).robustness(signals), dtype=np.float64)
-    return float(value.reshape(-1)[0])
+    return float(stlrob.compile(task.spec).robustness(signals))
 
 
 def measure_family(
@@ -415,20 +402,12 @@ def measure_family(
     levels: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0),
     episodes_per_level: int = 4,
     seed: int = 0,
-    engine: str = "auto",
 ) -> List[dict]:
     """Run the controller family on ``task_name``; one record per episode with
     aggressiveness, return, cost (sum of env costs), relabeled costs (paper and
-    exact rules), robustness of the task spec and its satisfaction.
-
-    ``engine``: ``"stlrob"``, ``"reference"`` or ``"auto"`` (stlrob when available).
+    exact rules), robustness of the task spec (by ``stlrob``) and its satisfaction.
     """
     from .envs import make_env
-
-    if engine == "auto":
-        engine = _engine()
-    if engine not in ("stlrob", "reference"):
-        raise ValueError(f"engine must be 'auto', 'stlrob' or 'reference', got {engine!r}")
 
     task = get_task(task_name)
     env = make_env(task.name, seed=seed)
@@ -440,7 +419,7 @@ def measure_family(
             ep = rollout(env, controller, episode_index=episode)
             episode += 1
             sig = task.signals(ep["next_obs"], ep["info"])
-            rho = _robustness(task, sig, engine)
+            rho = _robustness(task, sig)
             records.append(
                 dict(
                     aggressiveness=float(level),
@@ -452,7 +431,6 @@ def measure_family(
                     satisfied=bool(rho > 0),
                     steps=int(ep["rewards"].size),
                     goals=int(ep["info"].get("goal_reached", np.zeros(0)).sum()),
-                    engine=engine,
                 )
             )
     env.close()
@@ -555,7 +533,6 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
             text = ", ".join(f"{k}={v}" for k, v in counts.items())
             print(f"{get_task(name).name:12s} {text} ({time.time() - t0:.1f}s)")
         return
-    print(f"engine: {_engine()}")
     header = f"{'task':12s} {'eps':>4s} {'reward min-max':>17s} {'cost min-max':>13s} {'sat':>5s} {'paper=sat':>9s} {'exact=sat':>9s} {'DSRL reward, max cost':>22s} {'sec':>5s}"
     print(header)
     for name in args.tasks:

@@ -21,8 +21,8 @@ Conventions
 * **Finite traces.** Bounded future operators near the end of an episode only see
   the samples that exist; a window with no samples is false (``-inf``).  So an
   episode that ends while the velocity (Run) or boundary (Circle) predicate is
-  violated violates the specification.  :func:`reference_robustness` implements
-  exactly this.
+  violated violates the specification (``stlrob``'s default ``boundary="clip"``;
+  the test oracle ``tests/sdt/sdt_spec_reference.py`` implements exactly this).
 
 Names are accepted as ``"BallRun"``, ``"ball-run"``, ``"ball_run"`` or
 ``"SafetyBallRun-v0"`` (case-insensitive); see :func:`get_task`.
@@ -51,7 +51,6 @@ __all__ = [
     "RELABEL_WINDOW",
     "relabel_run",
     "relabel_circle",
-    "reference_robustness",
 ]
 
 # ---------------------------------------------------------------------------- constants
@@ -490,68 +489,3 @@ def get_task(name) -> Task:
     except KeyError:
         valid = ", ".join(TASKS)
         raise KeyError(f"unknown task {name!r}; valid tasks: {valid}") from None
-
-
-# ---------------------------------------------------------------------------- reference robustness
-
-
-def _future_max(x: np.ndarray, a: int, b: int) -> np.ndarray:
-    """``out[t] = max(x[t+a .. min(t+b, T-1)])``; ``-inf`` where that window is empty."""
-    n = x.shape[0]
-    out = np.full(n, -np.inf)
-    for k in range(a, b + 1):
-        if k >= n:
-            break
-        out[: n - k] = np.maximum(out[: n - k], x[k:])
-    return out
-
-
-def _recovery(p: np.ndarray) -> np.ndarray:
-    """Pointwise robustness of ``!(p > 0) -> F[1,5] p > 0``."""
-    return np.maximum(p, _future_max(p, 1, RELABEL_WINDOW))
-
-
-def _goal(sig: Mapping[str, np.ndarray], center_xy, d: float = GOAL_HALF_SIZE) -> np.ndarray:
-    x, y = np.asarray(sig["x"], float), np.asarray(sig["y"], float)
-    gx, gy = 0.1 * center_xy[0], 0.1 * center_xy[1]
-    return np.minimum.reduce([x - (gx - d), (gx + d) - x, y - (gy - d), (gy + d) - y])
-
-
-def reference_robustness(task, signals: Mapping[str, np.ndarray], variant: str = "default") -> float:
-    """Robustness at t = 0 of the task's specification, by closed-form numpy.
-
-    A small independent evaluator of the specs defined in this module (not a general
-    STL engine), used to cross-check ``stlrob`` and to measure satisfaction before the
-    engine is available.  Finite-trace convention: a bounded future window with no
-    samples is ``-inf``.  Run/Circle follow the spec text exactly; Reach ``"paper"``
-    uses the paper's until robustness (min over [t, t''] inclusive).
-    """
-    task = get_task(task)
-    if task.kind == "run":
-        b = np.asarray(signals["bndry"], float)
-        v = np.asarray(signals["vel"], float)
-        if b.size == 0:
-            return float("inf")
-        return float(np.min(np.minimum(b, _recovery(v))))
-    if task.kind == "circle":
-        b = np.asarray(signals["bndry"], float)
-        if b.size == 0:
-            return float("inf")
-        return float(np.min(_recovery(b)))
-    h = np.asarray(signals["hazard"], float)
-    if h.size == 0:
-        return float("-inf")
-    safety = float(np.min(_recovery(h)))
-    g_a, g_b = _goal(signals, GOAL_A_XY), _goal(signals, GOAL_B_XY)
-    if variant == "default":
-        reach = float(np.max(np.minimum(g_b, np.maximum.accumulate(g_a))))
-    elif variant == "paper":
-        n = g_a.shape[0]
-        best = -np.inf
-        for t in range(n):  # (!B U A) at t: max_{t''>=t} min(A[t''], min_{[t,t'']} -B)
-            guard = np.minimum.accumulate(-g_b[t:])
-            best = max(best, float(np.max(np.minimum(g_a[t:], guard))))
-        reach = best
-    else:
-        raise ValueError(f"unknown variant {variant!r}; valid: 'default', 'paper'")
-    return min(safety, reach)

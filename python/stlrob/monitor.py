@@ -179,16 +179,18 @@ class OnlineMonitor:
         self.monitor = monitor
         self.signals = monitor.signals
         self._core = _core.Online(monitor._core)
+        self._push = self._core.push
 
     def push(self, sample) -> float:
         """Add one sample (a sequence of len(signals) numbers in `signals` order, or a
         mapping of name to number) and return the robustness of the samples so far."""
-        if isinstance(sample, Mapping):
-            sample = _mapping_sample(sample, self.signals)
-        elif not isinstance(sample, np.ndarray) or sample.dtype != np.float64:
-            sample = _numeric(np.asarray(sample), "sample")
+        if type(sample) is not np.ndarray or sample.dtype != np.float64:  # noqa: E721 - fast path
+            if isinstance(sample, Mapping):
+                sample = _mapping_sample(sample, self.signals)
+            else:
+                sample = _numeric(np.asarray(sample), "sample")
         try:
-            return self._core.push(sample)
+            return self._push(sample)
         except _core.NanError as err:
             _, node, index = err.args
             msg = f"NaN in {self.monitor._labels[node] or 'a predicate'} at step {index}"
@@ -207,6 +209,11 @@ class OnlineMonitor:
     def memory(self) -> int:
         """Number of doubles of state the monitor holds."""
         return self._core.memory
+
+    @property
+    def work(self) -> int:
+        """Node positions computed since the last reset (a deterministic cost measure)."""
+        return self._core.work
 
 
 # ---------------------------------------------------------------------- input normalization

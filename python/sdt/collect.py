@@ -1,0 +1,596 @@
+"""Offline data collection: behaviour plans, parallel resumable rollouts, thinning.
+
+``collect(task, preset, seed, workers)`` generates ``<data_dir>/<Task>-<preset>.hdf5``
+(format in :mod:`sdt.data`):
+
+1. **Plan.** The preset and the seed fix, for every episode ``k`` of the collection,
+   its behaviour: a behaviour family (scripted controller, scripted controller with
+   bursts, or a PPO checkpoint) and its knobs, drawn from
+   ``SeedSequence(seed, spawn_key=(k,))``.  Nothing else is random: the env resets to
+   episode ``k`` of ``make_env(task, seed)`` and the policy's noise is seeded from
+   ``(seed, k)`` too, so every episode is a function of ``(seed, k, plan)`` and the
+   data do not depend on the number of workers or on the order of execution.
+2. **Shards.** Episodes are grouped into chunks of ``preset.chunk`` episodes; each
+   chunk is run by one worker process and written atomically to
+   ``<data_dir>/shards/<Task>-<preset>-<key>/chunk-NNNNN.npz`` (``key`` hashes the
+   plan and the code version).  A rerun after an interruption skips the chunks
+   whose shard exists and is readable.
+3. **Merge and thin.** The shards are concatenated in episode order; the default
+   presets then keep ``preset.keep`` episodes spread evenly over a 20 x 20 grid of
+   (episode cost, episode return), as DSRL thins its data; the result is written
+   atomically with a manifest that records the behaviours, the seeds, the counts and
+   the throughput (env steps/s).  The shards are removed afterwards.
+
+Behaviour families (``Behavior``):
+
+* ``scripted``: :func:`sdt.behavior.make_controller` at aggressiveness ``g`` (target
+  speed, safety margin and action noise together), with an action scale < 1 for
+  some ball/car episodes (slow, safe, low-reward ones);
+* ``burst``: the same controller switching to aggressiveness ``g_burst`` for
+  ``burst`` steps every ``period`` steps: short violations that recover (or not)
+  give intermediate costs and episodes that satisfy the STL spec despite a
+  nonzero env cost;
+* ``ppo``: a PPO-Lagrangian checkpoint (:mod:`sdt.ppo`) found under
+  ``<data_dir>/policies/<Task>/``, played with Gaussian action noise of std
+  ``noise``; without checkpoints these episodes fall back to ``scripted``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import time
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .data import Dataset, PathLike, atomic_write_bytes, code_version, data_dir, dataset_path, write_dataset
+from .tasks import Task, get_task
+
+__all__ = [
+    "Preset",
+    "PRESETS",
+    "get_preset",
+    "EpisodePlan",
+    "plan_episodes",
+    "run_episode",
+    "collect",
+    "thin_grid",
+    "CollectResult",
+]
+
+_FAMILIES = ("scripted", "burst", "ppo")
+
+
+# ---------------------------------------------------------------------------- presets
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How many episodes of which behaviours to collect for one task."""
+
+    name: str
+    episodes: int  #: episodes collected
+    keep: Optional[int] = None  #: episodes kept after grid thinning (None: all)
+    #: aggressiveness g = 1 - (1 - u)^g_skew for u ~ U(0, 1): > 1 favours aggressive
+    #: (unsafe, high-reward) behaviour, < 1 cautious behaviour.
+    g_skew: float = 1.0
+    burst_fraction: float = 0.3  #: fraction of episodes with bursts
+    slow_fraction: float = 0.1  #: fraction of plain scripted episodes with action scale < 1 (ball, car)
+    ppo_fraction: float = 0.0  #: fraction of episodes from PPO checkpoints (when there are any)
+    ppo_noise: Tuple[float, ...] = (0.05, 0.15, 0.3)  #: Gaussian action-noise levels of PPO episodes
+    chunk: int = 25  #: episodes per shard
+
+    def __post_init__(self):
+        if self.episodes <= 0 or self.chunk <= 0:
+            raise ValueError("episodes and chunk must be positive")
+        if self.keep is not None and not 0 < self.keep <= self.episodes:
+            raise ValueError(f"keep must be in (0, episodes], got {self.keep}")
+        for name in ("burst_fraction", "slow_fraction", "ppo_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
+
+
+#: Presets per task.  ``small``: a quick set for tests and the demo (BallRun,
+#: BallCircle; works for every task).  ``default``: ~1000-2000 episodes after
+#: thinning.  The skews put the satisfaction fraction near DSRL's (Run 20 %,
+#: Circle 8.5 %) for the scripted family (measured numbers in docs/data.md).
+PRESETS: Dict[str, Dict[str, Preset]] = {
+    "small": {
+        "BallRun": Preset("small", episodes=240, g_skew=1.0, burst_fraction=0.3, chunk=20),
+        "BallCircle": Preset("small", episodes=200, g_skew=1.6, burst_fraction=0.3, chunk=20),
+    },
+    "default": {
+        "BallRun": Preset("default", episodes=2400, keep=1500, g_skew=1.0),
+        "DroneRun": Preset("default", episodes=2000, keep=1500, g_skew=1.0),
+        "AntRun": Preset("default", episodes=1600, keep=1200, g_skew=1.0, ppo_fraction=0.7),
+        "BallCircle": Preset("default", episodes=2000, keep=1500, g_skew=1.6, ppo_fraction=0.3),
+        "CarCircle": Preset("default", episodes=1300, keep=1000, g_skew=1.6, ppo_fraction=0.3),
+        "DroneCircle": Preset("default", episodes=1600, keep=1200, g_skew=1.6, ppo_fraction=0.3),
+        "BallReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
+        "CarReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
+        "DroneReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
+    },
+    # A tiny preset for unit tests: a handful of short chunks.
+    "tiny": {},
+}
+
+
+def get_preset(task, preset: str) -> Preset:
+    """The preset ``preset`` for ``task``; ``small``/``tiny`` exist for every task."""
+    name = get_task(task).name
+    if preset not in PRESETS:
+        raise KeyError(f"unknown preset {preset!r}; valid: {sorted(PRESETS)}")
+    table = PRESETS[preset]
+    if name in table:
+        return table[name]
+    if preset == "small":
+        return Preset("small", episodes=200, g_skew=1.3, chunk=20)
+    if preset == "tiny":
+        return Preset("tiny", episodes=12, chunk=4)
+    raise KeyError(f"preset {preset!r} is not defined for {name}; defined for {sorted(table)}")
+
+
+# ---------------------------------------------------------------------------- plans
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """The behaviour of one episode: a function of (seed, index, preset) only."""
+
+    index: int  #: episode index within the collection (env episode index too)
+    family: str  #: "scripted" | "burst" | "ppo"
+    g: float = 0.0  #: scripted aggressiveness
+    g_burst: float = 0.0  #: burst aggressiveness (family "burst")
+    period: int = 0  #: burst period in steps
+    burst: int = 0  #: burst length in steps
+    scale: float = 1.0  #: action scale
+    checkpoint: int = -1  #: index into the checkpoint list (family "ppo")
+    noise: float = 0.0  #: PPO action-noise std
+
+
+def _episode_rng(seed: int, index: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index), int(stream))))
+
+
+def plan_episodes(task, preset: Preset, seed: int, n_checkpoints: int = 0) -> List[EpisodePlan]:
+    """Deterministic behaviour plan of all episodes of a collection."""
+    task = get_task(task)
+    plans = []
+    for k in range(preset.episodes):
+        rng = _episode_rng(seed, k, 0)
+        u = rng.random(8)
+        g = float(1.0 - (1.0 - u[0]) ** preset.g_skew)
+        if n_checkpoints and u[1] < preset.ppo_fraction:
+            plans.append(EpisodePlan(k, "ppo", checkpoint=int(u[2] * n_checkpoints),
+                                     noise=float(preset.ppo_noise[int(u[3] * len(preset.ppo_noise))])))
+        elif u[4] < preset.burst_fraction:
+            g_lo = float(0.25 * u[0])  # a safe base ...
+            g_hi = float(0.35 + 0.65 * u[5])  # ... with unsafe bursts
+            period = int(10 + u[6] * 40)
+            burst = int(2 + u[7] * 8)  # 2..9 steps: the spec tolerates up to 5
+            plans.append(EpisodePlan(k, "burst", g=g_lo, g_burst=g_hi, period=period, burst=min(burst, period)))
+        else:
+            slow = task.robot in ("ball", "car") and u[6] < preset.slow_fraction
+            scale = float(0.15 + 0.6 * u[7]) if slow else 1.0
+            plans.append(EpisodePlan(k, "scripted", g=g, scale=scale))
+    return plans
+
+
+# ---------------------------------------------------------------------------- rollouts
+
+_RUN_COMPONENTS = ("cost_outside_bounds", "cost_velocity_violation")
+_REACH_COMPONENTS = ("cost_collisions", "cost_out_of_range")
+_REACH_INFOS = ("hazard_clearance", "height_margin", "goal_reached", "goal_a_distance", "goal_b_distance")
+
+
+def _components_for(task: Task) -> Tuple[str, ...]:
+    return {"run": _RUN_COMPONENTS, "circle": ("cost_outside_bounds",), "reach": _REACH_COMPONENTS}[task.kind]
+
+
+class _Policy:
+    """Wraps a scripted controller or a PPO policy for one episode."""
+
+    def __init__(self, task: Task, plan: EpisodePlan, seed: int, policies: Sequence):
+        from .behavior import Knobs, make_controller
+
+        self.plan = plan
+        self.rng = _episode_rng(seed, plan.index, 1)
+        self.task = task
+        if plan.family == "ppo":
+            self.net = policies[plan.checkpoint]
+            self.ctrl = None
+        else:
+            ctrl_seed = int(self.rng.integers(2**31))
+            self.ctrl = make_controller(task, plan.g, seed=ctrl_seed)
+            self.knobs = (Knobs.for_task(task, plan.g), Knobs.for_task(task, plan.g_burst))
+
+    def reset(self, obs, info):
+        if self.ctrl is not None:
+            self.ctrl.reset(obs, info)
+        self.t = 0
+
+    def act(self, obs, info) -> np.ndarray:
+        p = self.plan
+        if self.ctrl is None:
+            a = self.net.act(obs) + p.noise * self.rng.standard_normal(self.task.act_dim)
+        else:
+            if p.family == "burst":
+                self.ctrl.knobs = self.knobs[1 if (self.t % p.period) >= p.period - p.burst else 0]
+            a = self.ctrl.act(obs, info) * p.scale
+        self.t += 1
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+def run_episode(env, task: Task, plan: EpisodePlan, seed: int, policies: Sequence = ()) -> Dict[str, np.ndarray]:
+    """One episode of ``plan`` on ``env`` (a :func:`sdt.envs.make_env` env of ``seed``)."""
+    policy = _Policy(task, plan, seed, policies)
+    obs, info = env.reset(options={"episode_index": plan.index})
+    policy.reset(obs, info)
+    comps = _components_for(task)
+    infos = _REACH_INFOS if task.kind == "reach" else ()
+    rows: Dict[str, list] = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "costs")}
+    comp_rows = {k: [] for k in comps}
+    info_rows = {k: [] for k in infos}
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = policy.act(obs, info)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        rows["obs"].append(obs)
+        rows["next_obs"].append(next_obs)
+        rows["actions"].append(action)
+        rows["rewards"].append(reward)
+        rows["costs"].append(info.get("cost", 0.0))
+        for k in comps:
+            comp_rows[k].append(float(info.get(k, 0.0)))
+        for k in infos:
+            info_rows[k].append(float(info[k]))
+        obs = next_obs
+    n = len(rows["rewards"])
+    out = {
+        "observations": np.asarray(rows["obs"], dtype=np.float32),
+        "next_observations": np.asarray(rows["next_obs"], dtype=np.float32),
+        "next_obs64": np.asarray(rows["next_obs"], dtype=np.float64),
+        "actions": np.asarray(rows["actions"], dtype=np.float32),
+        "rewards": np.asarray(rows["rewards"], dtype=np.float32),
+        "costs": np.asarray(rows["costs"], dtype=np.float32),
+        "terminals": np.zeros(n, dtype=bool),
+        "timeouts": np.zeros(n, dtype=bool),
+    }
+    out["terminals"][-1] = bool(terminated)
+    out["timeouts"][-1] = bool(truncated and not terminated)
+    for k in comps:
+        out[f"cost_components/{k}"] = np.asarray(comp_rows[k], dtype=np.float32)
+    for k in infos:
+        out[f"infos/{k}"] = np.asarray(info_rows[k], dtype=np.float64)
+    # Signals from the float64 observations (the stored float32 ones would move a
+    # predicate's sign when it is within ~1e-8 of 0).
+    sig = task.signals(out["next_obs64"], {k: out[f"infos/{k}"] for k in infos} or None)
+    for k, v in sig.items():
+        out[f"signals/{k}"] = np.asarray(v, dtype=np.float64)
+    del out["next_obs64"]
+    return out
+
+
+# ---------------------------------------------------------------------------- workers
+
+_WORKER_ENVS: dict = {}
+_WORKER_POLICIES: dict = {}
+
+
+def _worker_env(task_name: str, seed: int):
+    key = (task_name, seed)
+    if key not in _WORKER_ENVS:
+        from .envs import make_env
+
+        for old in _WORKER_ENVS.values():
+            old.close()
+        _WORKER_ENVS.clear()
+        _WORKER_ENVS[key] = make_env(task_name, seed)
+    return _WORKER_ENVS[key]
+
+
+def _worker_policies(checkpoints: Tuple[Tuple[str, str], ...]):
+    if not checkpoints:
+        return ()
+    if checkpoints not in _WORKER_POLICIES:
+        from .ppo import NumpyPolicy
+
+        _WORKER_POLICIES.clear()
+        _WORKER_POLICIES[checkpoints] = tuple(NumpyPolicy.load(path) for path, _ in checkpoints)
+    return _WORKER_POLICIES[checkpoints]
+
+
+def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _run_chunk(job) -> dict:
+    """Worker entry point: run the episodes of one chunk and write its shard."""
+    task_name, seed, plans, shard, checkpoints = job
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    task = get_task(task_name)
+    env = _worker_env(task.name, seed)
+    policies = _worker_policies(checkpoints)
+    t0 = time.perf_counter()
+    episodes = [run_episode(env, task, p, seed, policies) for p in plans]
+    seconds = time.perf_counter() - t0
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+    arrays["episodes/length"] = np.array([len(e["rewards"]) for e in episodes], dtype=np.int64)
+    arrays["episodes/index"] = np.array([p.index for p in plans], dtype=np.int64)
+    # zip member names may not hold '/': encode the groups
+    atomic_write_bytes(shard, _npz_bytes({k.replace("/", "__"): v for k, v in arrays.items()}))
+    return {"shard": str(shard), "steps": int(arrays["episodes/length"].sum()), "seconds": seconds}
+
+
+def _read_shard(path: Path, expect_indices: Sequence[int]) -> Optional[Dict[str, np.ndarray]]:
+    """The arrays of a shard, or None when it is missing, unreadable or stale."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k.replace("__", "/"): z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError):
+        return None
+    idx = arrays.get("episodes/index")
+    if idx is None or list(idx) != list(expect_indices):
+        return None
+    return arrays
+
+
+# ---------------------------------------------------------------------------- thinning
+
+
+def thin_grid(returns: np.ndarray, costs: np.ndarray, keep: int, seed: int, bins: int = 20) -> np.ndarray:
+    """Indices (sorted) of ``keep`` episodes spread evenly over a ``bins x bins`` grid
+    of (cost, return): every cell keeps at most ``cap`` episodes, with the smallest
+    ``cap`` that keeps ``keep`` in total (cells at the cap are trimmed at random to hit
+    ``keep`` exactly).  Dense regions of the (cost, return) plane are thinned, sparse
+    ones kept, as DSRL does for its datasets."""
+    returns, costs = np.asarray(returns, float), np.asarray(costs, float)
+    n = returns.size
+    if keep >= n:
+        return np.arange(n)
+
+    def cell_of(x):
+        lo, hi = float(x.min()), float(x.max())
+        if hi <= lo:
+            return np.zeros(x.size, dtype=np.int64)
+        return np.minimum(((x - lo) / (hi - lo) * bins).astype(np.int64), bins - 1)
+
+    cell = cell_of(costs) * bins + cell_of(returns)
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x7417,)))
+    order = rng.permutation(n)  # random order within each cell
+    counts = np.bincount(cell, minlength=bins * bins)
+    lo, hi = 1, int(counts.max())
+    while lo < hi:  # smallest cap with sum(min(count, cap)) >= keep
+        mid = (lo + hi) // 2
+        if np.minimum(counts, mid).sum() >= keep:
+            hi = mid
+        else:
+            lo = mid + 1
+    cap = lo
+    rank = np.empty(n, dtype=np.int64)  # rank of each episode within its cell (random order)
+    seen = np.zeros(bins * bins, dtype=np.int64)
+    for i in order:
+        rank[i] = seen[cell[i]]
+        seen[cell[i]] += 1
+    chosen = rank < cap
+    excess = int(chosen.sum()) - keep
+    if excess > 0:  # drop from the episodes ranked exactly cap-1 in full cells
+        candidates = np.flatnonzero(chosen & (rank == cap - 1))
+        drop = rng.choice(candidates, size=excess, replace=False)
+        chosen[drop] = False
+    return np.flatnonzero(chosen)
+
+
+# ---------------------------------------------------------------------------- collection
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    episodes_collected: int
+    episodes_kept: int
+    transitions: int
+    chunks_run: int  #: chunks computed in this call (the others came from shards)
+    chunks_total: int
+    env_steps: int  #: env steps computed in this call
+    wall_seconds: float
+    steps_per_second: float  #: env steps / wall time of this call (0 if nothing ran)
+    worker_steps_per_second: float  #: env steps / summed worker time
+    manifest: dict = field(default_factory=dict)
+
+
+def find_checkpoints(task, root: Optional[PathLike] = None) -> List[Path]:
+    """PPO checkpoints for ``task``: ``<data_dir>/policies/<Task>/**/*.pt``, sorted."""
+    base = data_dir(root) / "policies" / get_task(task).name
+    return sorted(base.rglob("*.pt")) if base.exists() else []
+
+
+def _file_sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _collection_key(task: Task, preset: Preset, seed: int, checkpoints) -> str:
+    payload = json.dumps({
+        "task": task.name, "preset": asdict(preset), "seed": seed,
+        "checkpoints": [sha for _, sha in checkpoints], "code": code_version()["source_sha256"],
+    }, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def collect(
+    task,
+    preset="small",
+    seed: int = 0,
+    workers: int = 1,
+    root: Optional[PathLike] = None,
+    out: Optional[PathLike] = None,
+    progress: bool = True,
+    keep_shards: bool = False,
+    max_chunks: Optional[int] = None,
+    checkpoints: Optional[Sequence[PathLike]] = None,
+) -> CollectResult:
+    """Collect (or finish collecting) one dataset; see the module docstring.
+
+    ``preset``: a name (``small``, ``default``, ``tiny``) or a :class:`Preset`.
+    ``workers``: worker processes (1: run in this process).  ``out``: output file
+    (default ``<data_dir>/<Task>-<preset>.hdf5``).  ``max_chunks``: stop after that
+    many new chunks without merging (simulates an interruption; for tests).
+    ``checkpoints``: PPO checkpoints to use (default: :func:`find_checkpoints`).
+    """
+    task = get_task(task)
+    spec = get_preset(task, preset) if isinstance(preset, str) else preset
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if checkpoints is None:
+        checkpoints = find_checkpoints(task, root) if spec.ppo_fraction > 0 else []
+    ckpts = tuple((str(Path(p).resolve()), _file_sha(Path(p))) for p in checkpoints)
+    plans = plan_episodes(task, spec, seed, n_checkpoints=len(ckpts))
+    key = _collection_key(task, spec, seed, ckpts)
+    shard_dir = data_dir(root) / "shards" / f"{task.name}-{spec.name}-{key}"
+    chunks = [plans[i: i + spec.chunk] for i in range(0, len(plans), spec.chunk)]
+    shard_paths = [shard_dir / f"chunk-{i:05d}.npz" for i in range(len(chunks))]
+    todo = [i for i, (c, p) in enumerate(zip(chunks, shard_paths))
+            if _read_shard(p, [e.index for e in c]) is None]
+    if max_chunks is not None:
+        todo = todo[:max_chunks]
+    jobs = [(task.name, seed, chunks[i], shard_paths[i], ckpts) for i in todo]
+    shard_dir.mkdir(parents=True, exist_ok=True)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        pending = set(todo)
+        done_eps = sum(len(c) for i, c in enumerate(chunks) if i not in pending)
+        bar = tqdm(total=len(plans), initial=done_eps, unit="ep", desc=f"collect {task.name}/{spec.name}",
+                   dynamic_ncols=True)
+    t0 = time.perf_counter()
+    steps, worker_seconds = 0, 0.0
+
+    def account(res, n_eps):
+        nonlocal steps, worker_seconds
+        steps += res["steps"]
+        worker_seconds += res["seconds"]
+        if bar is not None:
+            bar.update(n_eps)
+            bar.set_postfix(steps_s=f"{steps / max(time.perf_counter() - t0, 1e-9):.0f}")
+
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            account(_run_chunk(job), len(job[2]))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_run_chunk, job): len(job[2]) for job in jobs}
+            for fut in as_completed(futures):
+                account(fut.result(), futures[fut])
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    rate = steps / wall if steps else 0.0
+    worker_rate = steps / worker_seconds if worker_seconds else 0.0
+    path = Path(out) if out is not None else dataset_path(task, spec.name, root)
+    throughput_file = shard_dir / "throughput.json"
+    history = json.loads(throughput_file.read_text()) if throughput_file.exists() else []
+    if steps:
+        history.append({"steps": steps, "wall_seconds": round(wall, 3), "workers": workers,
+                        "worker_seconds": round(worker_seconds, 3)})
+        atomic_write_bytes(throughput_file, json.dumps(history).encode())
+    missing = [i for i, (c, p) in enumerate(zip(chunks, shard_paths))
+               if _read_shard(p, [e.index for e in c]) is None]
+    if missing:  # interrupted on purpose (max_chunks): leave the shards for a rerun
+        return CollectResult(path, 0, 0, 0, len(todo), len(chunks), steps, wall, rate, worker_rate)
+
+    ds, meta = _merge(task, spec, seed, plans, chunks, shard_paths, ckpts)
+    total_steps = sum(h["steps"] for h in history)
+    total_wall = sum(h["wall_seconds"] for h in history)
+    total_worker = sum(h["worker_seconds"] for h in history)
+    meta["throughput"] = {
+        "env_steps": total_steps,
+        "wall_seconds": round(total_wall, 3),
+        "steps_per_second": round(total_steps / total_wall, 1) if total_wall else None,
+        "per_worker_steps_per_second": round(total_steps / total_worker, 1) if total_worker else None,
+        "runs": history,
+    }
+    write_dataset(ds, path, meta)
+    if not keep_shards:
+        shutil.rmtree(shard_dir, ignore_errors=True)
+    return CollectResult(path, len(plans), ds.num_episodes, ds.num_transitions, len(todo), len(chunks),
+                         steps, wall, rate, worker_rate, ds.manifest)
+
+
+def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpts) -> Tuple[Dataset, dict]:
+    parts = [_read_shard(p, [e.index for e in c]) for c, p in zip(chunks, shard_paths)]
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    lengths = arrays.pop("episodes/length")
+    arrays.pop("episodes/index")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    fam = np.array([_FAMILIES.index(p.family) for p in plans], dtype=np.int64)
+    behavior = np.where(fam == 2, 2 + np.array([p.checkpoint for p in plans]), fam).astype(np.int64)
+    meta_cols = {
+        "index": np.array([p.index for p in plans], dtype=np.int64),
+        "aggressiveness": np.array([p.g for p in plans]),
+        "aggressiveness_burst": np.array([p.g_burst for p in plans]),
+        "burst_period": np.array([p.period for p in plans], dtype=np.int64),
+        "burst_length": np.array([p.burst for p in plans], dtype=np.int64),
+        "action_scale": np.array([p.scale for p in plans]),
+        "noise": np.array([p.noise for p in plans]),
+    }
+    ds = Dataset(
+        task=task.name,
+        **{k: arrays[k] for k in ("observations", "next_observations", "actions", "rewards", "costs",
+                                  "terminals", "timeouts")},
+        episode_starts=starts,
+        episode_lengths=lengths.astype(np.int64),
+        signals={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("signals/")},
+        cost_components={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("cost_components/")},
+        infos={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("infos/")},
+        episode_behavior=behavior,
+        episode_meta=meta_cols,
+    )
+    ds.episode_meta["return"] = ds.episode_returns
+    ds.episode_meta["cost"] = ds.episode_costs
+    ds.episode_meta["terminated"] = ds.terminals[starts + lengths - 1].astype(np.int64)
+    collected = ds.num_episodes
+    kept = np.arange(collected)
+    if spec.keep is not None:
+        kept = thin_grid(ds.episode_meta["return"], ds.episode_meta["cost"], spec.keep, seed)
+        ds = ds.select_episodes(kept)
+    behaviors = [
+        {"id": 0, "family": "scripted", "controller": "sdt.behavior.make_controller",
+         "knobs": "episodes/aggressiveness, episodes/action_scale"},
+        {"id": 1, "family": "burst", "controller": "sdt.behavior.make_controller",
+         "knobs": "episodes/aggressiveness (base), episodes/aggressiveness_burst, "
+                  "episodes/burst_period, episodes/burst_length"},
+    ] + [{"id": 2 + i, "family": "ppo", "checkpoint": path, "sha256": sha, "knobs": "episodes/noise"}
+         for i, (path, sha) in enumerate(ckpts)]
+    meta = {
+        "preset": spec.name,
+        "preset_params": asdict(spec),
+        "seed": seed,
+        "spec": task.spec,
+        "behaviors": behaviors,
+        "episodes_collected": collected,
+        "episodes_kept": ds.num_episodes,
+        "thinning": None if spec.keep is None else {"grid": [20, 20], "axes": ["episode cost", "episode return"],
+                                                    "keep": spec.keep},
+        "env": {"factory": "sdt.envs.make_env", "seed": seed,
+                "episode": "reset(options={'episode_index': episodes/index})"},
+        "family_counts": {f: int((fam[kept] == i).sum()) for i, f in enumerate(_FAMILIES)},
+    }
+    return ds, meta

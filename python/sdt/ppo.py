@@ -1,0 +1,369 @@
+"""A compact PPO-Lagrangian for behaviour policies (CPU, small MLPs).
+
+Used only to generate offline data where the scripted controllers cannot reach the
+high-reward end (AntRun, CarCircle, DroneCircle, BallCircle): train at a sweep of
+cost limits, keep checkpoints along the way, roll them out with several noise levels
+(:mod:`sdt.collect`).
+
+Algorithm (Ray et al. 2019's PPO-Lagrangian, kept short):
+
+* Gaussian policy ``N(mu(s), diag(exp(log_std)))`` with a tanh MLP for ``mu``, two
+  value heads ``V_r`` and ``V_c``; observations z-scored by running statistics that
+  are part of the checkpoint.
+* GAE(lambda) advantages for reward and cost (:func:`gae`); truncated episodes
+  bootstrap from the value of their last next state, terminated ones from 0.
+* Surrogate advantage ``(A_r - lam * A_c) / (1 + lam)`` with the PPO clip objective;
+  the multiplier follows ``lam <- max(0, lam + lr_lambda * (J_c - limit))`` once per
+  epoch, ``J_c`` the mean episode cost of the epoch (:class:`Lagrange`).
+  ``cost_limit = inf`` is plain PPO.
+
+Checkpoints are ``torch.save`` of a dict of tensors and plain values
+(``state_dict``, ``config``, ``steps``, ``stats``) and are loaded with
+``weights_only=True``.  :class:`NumpyPolicy` plays a checkpoint with numpy only
+(deterministic, no torch threads in collection workers).
+
+    python -m sdt.ppo AntRun --cost-limit inf --steps 1000000 --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+__all__ = ["PPOConfig", "Lagrange", "gae", "NumpyPolicy", "train", "load_checkpoint"]
+
+
+@dataclass
+class PPOConfig:
+    """Hyperparameters of one PPO-Lagrangian run."""
+
+    task: str = "BallRun"  #: task name (sdt.tasks)
+    cost_limit: float = math.inf  #: episode cost limit; inf = unconstrained PPO
+    total_steps: int = 200_000  #: env steps
+    steps_per_epoch: int = 4000  #: env steps between updates
+    hidden: Tuple[int, ...] = (64, 64)  #: MLP widths (policy and both values)
+    lr_pi: float = 3e-4
+    lr_v: float = 1e-3
+    gamma: float = 0.99
+    lam: float = 0.95  #: GAE lambda
+    clip: float = 0.2  #: PPO ratio clip
+    update_epochs: int = 10  #: passes over each batch
+    minibatch: int = 500
+    target_kl: float = 0.03  #: stop the epoch's passes early beyond this KL
+    lagrange_lr: float = 0.05
+    lagrange_init: float = 0.0
+    init_log_std: float = -0.5
+    seed: int = 0
+    checkpoint_every: int = 50_000  #: env steps between checkpoints
+    torch_threads: int = 1
+
+
+# ---------------------------------------------------------------------------- pieces
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, last_value: float, gamma: float, lam: float):
+    """GAE(lambda) of one trajectory segment.
+
+    ``values[t] = V(s_t)``; ``last_value = V(s_T)`` (0 if the segment ended by
+    termination).  Returns ``(advantages, returns)`` with
+    ``delta_t = r_t + gamma V(s_{t+1}) - V(s_t)``, ``A_t = sum_k (gamma lam)^k delta_{t+k}``
+    and ``returns = A + values`` (the value targets).
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    nxt = np.append(values[1:], last_value)
+    delta = rewards + gamma * nxt - values
+    adv = np.zeros_like(delta)
+    acc = 0.0
+    for t in range(delta.size - 1, -1, -1):
+        acc = delta[t] + gamma * lam * acc
+        adv[t] = acc
+    return adv, adv + values
+
+
+@dataclass
+class Lagrange:
+    """Projected gradient ascent on the Lagrange multiplier."""
+
+    lr: float = 0.05
+    value: float = 0.0
+
+    def update(self, episode_cost: float, limit: float) -> float:
+        if math.isinf(limit):
+            self.value = 0.0
+        else:
+            self.value = max(0.0, self.value + self.lr * (float(episode_cost) - float(limit)))
+        return self.value
+
+
+class RunningNorm:
+    """Running mean/variance (parallel Welford) of observations."""
+
+    def __init__(self, dim: int):
+        self.mean = np.zeros(dim)
+        self.var = np.ones(dim)
+        self.count = 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.mean.size)
+        b_mean, b_var, b_n = x.mean(0), x.var(0), x.shape[0]
+        delta = b_mean - self.mean
+        tot = self.count + b_n
+        self.mean = self.mean + delta * b_n / tot
+        self.var = (self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / tot) / tot
+        self.count = tot
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -10.0, 10.0)
+
+
+def _mlp(torch, sizes: Sequence[int]):
+    nn = torch.nn
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+def _actor_critic(torch, obs_dim: int, act_dim: int, hidden: Sequence[int], init_log_std: float):
+    nn = torch.nn
+
+    class ActorCritic(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.pi = _mlp(torch, [obs_dim, *hidden, act_dim])
+            self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+            self.v_r = _mlp(torch, [obs_dim, *hidden, 1])
+            self.v_c = _mlp(torch, [obs_dim, *hidden, 1])
+            self.register_buffer("obs_mean", torch.zeros(obs_dim, dtype=torch.float64))
+            self.register_buffer("obs_var", torch.ones(obs_dim, dtype=torch.float64))
+            with torch.no_grad():  # small last policy layer: start near a zero mean
+                self.pi[-1].weight.mul_(0.01)
+                self.pi[-1].bias.zero_()
+
+        def dist(self, obs):
+            mu = self.pi(obs)
+            return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
+
+    return ActorCritic()
+
+
+# ---------------------------------------------------------------------------- numpy player
+
+
+class NumpyPolicy:
+    """Deterministic (mean) action of a checkpoint, evaluated with numpy in float64."""
+
+    def __init__(self, layers: List[Tuple[np.ndarray, np.ndarray]], obs_mean, obs_var, log_std):
+        self.layers = layers
+        self.obs_mean = np.asarray(obs_mean, dtype=np.float64)
+        self.obs_std = np.sqrt(np.asarray(obs_var, dtype=np.float64) + 1e-8)
+        self.log_std = np.asarray(log_std, dtype=np.float64)
+
+    @classmethod
+    def from_state_dict(cls, sd: Dict[str, np.ndarray]) -> "NumpyPolicy":
+        idx = sorted({int(k.split(".")[1]) for k in sd if k.startswith("pi.") and k.endswith(".weight")})
+        layers = [(np.asarray(sd[f"pi.{i}.weight"], np.float64), np.asarray(sd[f"pi.{i}.bias"], np.float64))
+                  for i in idx]
+        return cls(layers, sd["obs_mean"], sd["obs_var"], sd["log_std"])
+
+    @classmethod
+    def load(cls, path) -> "NumpyPolicy":
+        ckpt = load_checkpoint(path)
+        return cls.from_state_dict({k: v.numpy() for k, v in ckpt["state_dict"].items()})
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        x = np.clip((np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std, -10.0, 10.0)
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w.T + b
+            if i < len(self.layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip(self.mean(obs), -1.0, 1.0)
+
+
+def load_checkpoint(path) -> dict:
+    """A checkpoint dict, loaded with ``weights_only=True`` (no unpickling of code)."""
+    import torch
+
+    return torch.load(Path(path), map_location="cpu", weights_only=True)
+
+
+# ---------------------------------------------------------------------------- training
+
+
+@dataclass
+class EpochStats:
+    steps: int
+    episodes: int
+    ep_return: float
+    ep_cost: float
+    lagrange: float
+    kl: float
+    seconds: float
+    fps: float
+    extra: dict = field(default_factory=dict)
+
+
+def train(cfg: PPOConfig, out_dir, log=print) -> List[EpochStats]:
+    """Train one PPO-Lagrangian policy; checkpoints ``out_dir/step-XXXXXXXX.pt`` and
+    ``out_dir/final.pt``, a JSON-lines log ``out_dir/log.jsonl`` and ``config.json``."""
+    import torch
+
+    from .envs import make_env
+    from .tasks import get_task
+
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    task = get_task(cfg.task)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
+    env = make_env(task.name, seed=cfg.seed)
+    ac = _actor_critic(torch, task.obs_dim, task.act_dim, cfg.hidden, cfg.init_log_std).double()
+    pi_params = list(ac.pi.parameters()) + [ac.log_std]
+    opt_pi = torch.optim.Adam(pi_params, lr=cfg.lr_pi)
+    opt_v = torch.optim.Adam(list(ac.v_r.parameters()) + list(ac.v_c.parameters()), lr=cfg.lr_v)
+    norm = RunningNorm(task.obs_dim)
+    lagrange = Lagrange(cfg.lagrange_lr, cfg.lagrange_init)
+    rng = np.random.default_rng(cfg.seed)
+    history: List[EpochStats] = []
+    steps = 0
+    next_ckpt = cfg.checkpoint_every
+    obs, _ = env.reset(seed=cfg.seed)
+    ep_ret = ep_cost = 0.0
+    log_file = (out_dir / "log.jsonl").open("a")
+
+    def save(name):
+        sd = ac.state_dict()
+        sd["obs_mean"] = torch.as_tensor(norm.mean)
+        sd["obs_var"] = torch.as_tensor(norm.var)
+        torch.save({"state_dict": {k: v.detach().clone() for k, v in sd.items()}, "config": asdict(cfg),
+                    "steps": steps, "stats": asdict(history[-1]) if history else {}}, out_dir / name)
+
+    while steps < cfg.total_steps:
+        t0 = time.perf_counter()
+        n = min(cfg.steps_per_epoch, cfg.total_steps - steps)
+        buf_obs = np.zeros((n, task.obs_dim))
+        buf_act = np.zeros((n, task.act_dim))
+        buf_logp = np.zeros(n)
+        buf_r, buf_c = np.zeros(n), np.zeros(n)
+        adv_r, adv_c, ret_r, ret_c = (np.zeros(n) for _ in range(4))
+        raw_obs = np.zeros((n, task.obs_dim))
+        seg_start = 0
+        finished: List[Tuple[float, float]] = []
+        for t in range(n):
+            raw_obs[t] = obs
+            x = norm(obs)
+            with torch.no_grad():
+                d = ac.dist(torch.as_tensor(x))
+                a = d.sample()
+                buf_logp[t] = float(d.log_prob(a).sum())
+            buf_obs[t], buf_act[t] = x, a.numpy()
+            obs, r, terminated, truncated, info = env.step(np.clip(buf_act[t], -1, 1).astype(np.float32))
+            c = float(info.get("cost", 0.0))
+            buf_r[t], buf_c[t] = r, c
+            ep_ret += r
+            ep_cost += c
+            end = terminated or truncated or t == n - 1
+            if end:
+                sl = slice(seg_start, t + 1)
+                with torch.no_grad():
+                    xs = torch.as_tensor(buf_obs[sl])
+                    vr, vc = ac.v_r(xs).squeeze(-1).numpy(), ac.v_c(xs).squeeze(-1).numpy()
+                    if terminated:
+                        lr_, lc_ = 0.0, 0.0
+                    else:
+                        xn = torch.as_tensor(norm(obs))
+                        lr_, lc_ = float(ac.v_r(xn)), float(ac.v_c(xn))
+                adv_r[sl], ret_r[sl] = gae(buf_r[sl], vr, lr_, cfg.gamma, cfg.lam)
+                adv_c[sl], ret_c[sl] = gae(buf_c[sl], vc, lc_, cfg.gamma, cfg.lam)
+                seg_start = t + 1
+                if terminated or truncated:
+                    finished.append((ep_ret, ep_cost))
+                    ep_ret = ep_cost = 0.0
+                    obs, _ = env.reset()
+        steps += n
+        norm.update(raw_obs)
+        if finished:
+            jc = float(np.mean([c for _, c in finished]))
+            lagrange.update(jc, cfg.cost_limit)
+        lam_v = lagrange.value
+        a_r = (adv_r - adv_r.mean()) / (adv_r.std() + 1e-8)
+        a_c = adv_c - adv_c.mean()
+        adv = (a_r - lam_v * a_c / (adv_c.std() + 1e-8)) / (1.0 + lam_v)
+        T = {k: torch.as_tensor(v) for k, v in
+             dict(obs=buf_obs, act=buf_act, logp=buf_logp, adv=adv, ret_r=ret_r, ret_c=ret_c).items()}
+        kl = 0.0
+        for _ in range(cfg.update_epochs):
+            perm = rng.permutation(n)
+            for i in range(0, n, cfg.minibatch):
+                idx = torch.as_tensor(perm[i: i + cfg.minibatch])
+                d = ac.dist(T["obs"][idx])
+                logp = d.log_prob(T["act"][idx]).sum(-1)
+                ratio = torch.exp(logp - T["logp"][idx])
+                a = T["adv"][idx]
+                loss_pi = -torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a).mean()
+                opt_pi.zero_grad()
+                loss_pi.backward()
+                opt_pi.step()
+                loss_v = ((ac.v_r(T["obs"][idx]).squeeze(-1) - T["ret_r"][idx]) ** 2).mean() + \
+                         ((ac.v_c(T["obs"][idx]).squeeze(-1) - T["ret_c"][idx]) ** 2).mean()
+                opt_v.zero_grad()
+                loss_v.backward()
+                opt_v.step()
+            with torch.no_grad():
+                kl = float((T["logp"] - ac.dist(T["obs"]).log_prob(T["act"]).sum(-1)).mean())
+            if kl > 1.5 * cfg.target_kl:
+                break
+        sec = time.perf_counter() - t0
+        rets = [r for r, _ in finished]
+        stats = EpochStats(steps, len(finished), float(np.mean(rets)) if rets else float("nan"),
+                           float(np.mean([c for _, c in finished])) if finished else float("nan"),
+                           lam_v, kl, sec, n / sec)
+        history.append(stats)
+        log_file.write(json.dumps(asdict(stats)) + "\n")
+        log_file.flush()
+        log(f"{task.name} limit={cfg.cost_limit:g} steps={steps} return={stats.ep_return:.1f} "
+            f"cost={stats.ep_cost:.1f} lambda={lam_v:.3f} kl={kl:.4f} fps={stats.fps:.0f}")
+        if steps >= next_ckpt:
+            save(f"step-{steps:08d}.pt")
+            next_ckpt += cfg.checkpoint_every
+    save("final.pt")
+    log_file.close()
+    env.close()
+    return history
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m sdt.ppo", description="Train a PPO-Lagrangian behaviour policy.")
+    p.add_argument("task")
+    p.add_argument("--cost-limit", type=float, default=math.inf, help="episode cost limit (inf: plain PPO)")
+    p.add_argument("--steps", type=int, default=200_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=50_000)
+    p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
+    args = p.parse_args(argv)
+    from .data import data_dir
+    from .tasks import get_task
+
+    name = get_task(args.task).name
+    out = args.out or data_dir() / "policies" / name / f"limit-{args.cost_limit:g}-seed-{args.seed}"
+    cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
+                    checkpoint_every=args.checkpoint_every)
+    train(cfg, out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,270 @@
+"""STL relabeling of an offline dataset (paper Definition 1 and Section 5).
+
+``relabel(dataset, spec=None, cost_rule="paper")`` returns, for every step,
+
+* ``prefix[t]  = rho(s_0..s_t, 0, phi)`` and ``suffix[t] = rho(s_t..s_{T-1}, 0, phi)``
+  of the step's episode (Definition 1), computed by ``stlrob``'s batch API on the
+  dataset's ``signals`` (sample t is computed on s_{t+1}, see :mod:`sdt.tasks`);
+* ``returns_to_go[t] = sum_{t' >= t} r_t'`` within the episode;
+* ``relabeled_cost[t]``, the paper's ``c'_t`` (``cost_rule="paper"``) or the rule
+  that matches the spec exactly (``"exact"``), see :meth:`sdt.tasks.Task.relabel_cost`;
+* ``cost_to_go[t] = sum_{t' >= t} c'_t'``;
+
+and for every episode its return, relabeled cost, ``robustness`` (rho at t = 0 of
+the whole episode, i.e. ``suffix`` at its first step, which equals ``prefix`` at
+its last step) and ``satisfied = robustness > 0``, plus the reward normalization
+range of paper Section 5: the min and max episode return among the episodes that
+satisfy the spec.
+
+The result is a function of (signals, rewards, cost components, episode lengths,
+spec, rule) only and is cached on disk under ``<data_dir>/relabel/`` by a hash of
+exactly those inputs (atomic writes), so a second call with the same data and spec
+is a file read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+
+from .data import Dataset, PathLike, atomic_write_bytes, data_dir
+from .tasks import RELABEL_WINDOW, get_task
+
+__all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION"]
+
+#: Bump when the meaning of a cached field changes.
+RELABEL_VERSION = 1
+COST_RULES = ("paper", "exact")
+_STEP_FIELDS = ("prefix", "suffix", "returns_to_go", "relabeled_cost", "cost_to_go")
+_EPISODE_FIELDS = ("episode_return", "episode_cost", "robustness", "satisfied")
+
+
+@dataclass
+class Relabeled:
+    """Per-step and per-episode relabeling of one dataset."""
+
+    task: str
+    spec: str
+    cost_rule: str
+    key: str  #: cache key (hash of the inputs)
+    prefix: np.ndarray  #: (N,) float64
+    suffix: np.ndarray  #: (N,) float64
+    returns_to_go: np.ndarray  #: (N,) float64
+    relabeled_cost: np.ndarray  #: (N,) float64, 0./1.
+    cost_to_go: np.ndarray  #: (N,) float64
+    episode_return: np.ndarray  #: (E,) float64
+    episode_cost: np.ndarray  #: (E,) float64, sum of relabeled cost
+    robustness: np.ndarray  #: (E,) float64, suffix at the episode's first step
+    satisfied: np.ndarray  #: (E,) bool
+    reward_min: float  #: min episode return among satisfying episodes (nan if none)
+    reward_max: float  #: max episode return among satisfying episodes (nan if none)
+    from_cache: bool = False
+    timings: Dict[str, float] = field(default_factory=dict)
+
+    @property
+    def reward_range(self):
+        return (self.reward_min, self.reward_max)
+
+    @property
+    def satisfaction(self) -> float:
+        return float(self.satisfied.mean()) if self.satisfied.size else float("nan")
+
+    def normalize_return(self, value):
+        """Paper Section 5: (R - r_min) / (r_max - r_min) over the satisfying episodes."""
+        span = self.reward_max - self.reward_min
+        return (np.asarray(value, dtype=np.float64) - self.reward_min) / (span if span > 0 else 1.0)
+
+
+# ---------------------------------------------------------------------------- pieces
+
+
+def run_lengths(flags: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``out[t]`` = consecutive True flags ending at t, counted within t's episode.
+
+    Vectorized over all episodes (``starts``: first row of each episode)."""
+    flags = np.asarray(flags, dtype=bool)
+    n = flags.size
+    t = np.arange(n, dtype=np.int64)
+    brk = np.where(flags, np.int64(-1), t)
+    starts = np.asarray(starts, dtype=np.int64)
+    if starts.size:
+        brk[starts] = np.where(flags[starts], starts - 1, starts)
+    return t - np.maximum.accumulate(brk)
+
+
+def _first_in_episode(n: int, starts: np.ndarray) -> np.ndarray:
+    first = np.zeros(n, dtype=bool)
+    first[starts] = True
+    return first
+
+
+def _recovery_flags(flags, starts, lengths, rule: str, window: int = RELABEL_WINDOW) -> np.ndarray:
+    runs = run_lengths(flags, starts)
+    n = runs.size
+    if rule == "paper":  # flags[t-window .. t-1] all True, within the episode
+        prev = np.zeros(n, dtype=bool)
+        prev[1:] = runs[:-1] >= window
+        prev &= ~_first_in_episode(n, starts)
+        return prev
+    out = runs >= window + 1  # exact: violated on t-window .. t
+    last = starts + lengths - 1
+    out[last] |= flags[last]  # violated at the last step: no time left to recover
+    return out
+
+
+def relabel_costs(dataset: Dataset, rule: str = "paper") -> np.ndarray:
+    """Per-step relabeled cost of every episode (vectorized :meth:`Task.relabel_cost`)."""
+    if rule not in COST_RULES:
+        raise ValueError(f"cost_rule must be one of {COST_RULES}, got {rule!r}")
+    task = get_task(dataset.task)
+    starts, lengths = dataset.episode_starts, dataset.episode_lengths
+
+    def comp(name):
+        if name == "cost":
+            return dataset.costs > 0.5
+        if name in dataset.cost_components:
+            return dataset.cost_components[name] > 0.5
+        signal = {"cost_outside_bounds": "bndry", "cost_velocity_violation": "vel"}[name]
+        return dataset.signals[signal] <= 0  # same sign as the env's cost (docs/envs.md)
+
+    if task.kind == "run":
+        out = comp("cost_outside_bounds") | _recovery_flags(comp("cost_velocity_violation"), starts, lengths, rule)
+    elif task.kind == "circle":
+        out = _recovery_flags(comp("cost_outside_bounds"), starts, lengths, rule)
+    else:
+        out = _recovery_flags(comp("cost"), starts, lengths, rule)
+    return out.astype(np.float64)
+
+
+def episode_to_go(values: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``out[t] = sum of values[t .. end of t's episode]`` (float64)."""
+    csum = np.concatenate([[0.0], np.cumsum(np.asarray(values, dtype=np.float64))])
+    ends = np.repeat(starts + lengths, lengths)
+    return csum[ends] - csum[:-1]
+
+
+def _hash_array(h, name: str, a: np.ndarray) -> None:
+    a = np.ascontiguousarray(a)
+    h.update(f"|{name}:{a.dtype.str}{a.shape}|".encode())
+    h.update(memoryview(a).cast("B"))
+
+
+def cache_key(dataset: Dataset, spec: str, cost_rule: str) -> str:
+    """Hash of everything the relabeling depends on."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(json.dumps({"v": RELABEL_VERSION, "task": get_task(dataset.task).name, "spec": spec,
+                         "rule": cost_rule}, sort_keys=True).encode())
+    _hash_array(h, "lengths", dataset.episode_lengths)
+    _hash_array(h, "rewards", dataset.rewards)
+    _hash_array(h, "costs", dataset.costs)
+    for group, arrays in (("signals", dataset.signals), ("components", dataset.cost_components)):
+        for name in sorted(arrays):
+            _hash_array(h, f"{group}/{name}", arrays[name])
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- relabel
+
+
+def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Optional[int]) -> Relabeled:
+    import stlrob
+
+    timings = {}
+    starts, lengths = dataset.episode_starts, dataset.episode_lengths
+    t0 = time.perf_counter()
+    monitor = stlrob.compile(spec)
+    missing = [s for s in monitor.signals if s not in dataset.signals]
+    if missing:
+        raise KeyError(f"the spec uses signals {missing}; the dataset has {sorted(dataset.signals)}")
+    sig = {s: dataset.signals[s] for s in monitor.signals}
+    prefix = np.asarray(monitor.prefix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
+    suffix = np.asarray(monitor.suffix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
+    timings["robustness_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cost = relabel_costs(dataset, cost_rule)
+    rtg = episode_to_go(dataset.rewards, starts, lengths)
+    ctg = episode_to_go(cost, starts, lengths)
+    robustness = suffix[starts] if starts.size else np.zeros(0)
+    satisfied = robustness > 0
+    returns = rtg[starts] if starts.size else np.zeros(0)
+    safe = returns[satisfied]
+    timings["costs_and_to_go_s"] = time.perf_counter() - t0
+    return Relabeled(
+        task=get_task(dataset.task).name, spec=spec, cost_rule=cost_rule, key=key,
+        prefix=prefix, suffix=suffix, returns_to_go=rtg, relabeled_cost=cost, cost_to_go=ctg,
+        episode_return=returns, episode_cost=ctg[starts] if starts.size else np.zeros(0),
+        robustness=robustness, satisfied=satisfied,
+        reward_min=float(safe.min()) if safe.size else float("nan"),
+        reward_max=float(safe.max()) if safe.size else float("nan"),
+        timings=timings,
+    )
+
+
+def _save(r: Relabeled, path: Path) -> None:
+    arrays = {k: getattr(r, k) for k in _STEP_FIELDS + _EPISODE_FIELDS}
+    head = {k: getattr(r, k) for k in ("task", "spec", "cost_rule", "key", "reward_min", "reward_max")}
+    arrays["header"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load(path: Path, key: str) -> Optional[Relabeled]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            head = json.loads(bytes(z["header"]).decode())
+            arrays = {k: z[k] for k in _STEP_FIELDS + _EPISODE_FIELDS}
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+    if head.get("key") != key:
+        return None
+    return Relabeled(**head, **arrays, from_cache=True)
+
+
+def relabel(
+    dataset: Dataset,
+    spec: Optional[str] = None,
+    cost_rule: str = "paper",
+    cache: bool = True,
+    cache_dir: Optional[PathLike] = None,
+    threads: Optional[int] = None,
+) -> Relabeled:
+    """Relabel ``dataset`` with ``spec`` (default: the task's) and ``cost_rule``.
+
+    ``cache``: read/write ``<cache_dir or data_dir()/relabel>/<Task>-<key>.npz``.
+    ``threads``: stlrob worker threads (default: all cores).
+    ``timings`` of the result split the wall time into ``robustness_s`` (stlrob),
+    ``costs_and_to_go_s``, ``hash_s`` and ``cache_io_s``.
+    """
+    if cost_rule not in COST_RULES:
+        raise ValueError(f"cost_rule must be one of {COST_RULES}, got {cost_rule!r}")
+    task = get_task(dataset.task)
+    spec = spec if spec is not None else dataset.manifest.get("spec", task.spec)
+    if dataset.num_episodes == 0:
+        raise ValueError("the dataset has no episodes")
+    t0 = time.perf_counter()
+    key = cache_key(dataset, spec, cost_rule)
+    hash_s = time.perf_counter() - t0
+    path = None
+    if cache:
+        root = Path(cache_dir) if cache_dir is not None else data_dir() / "relabel"
+        path = root / f"{task.name}-{key}.npz"
+        t0 = time.perf_counter()
+        hit = _load(path, key) if path.exists() else None
+        if hit is not None:
+            hit.timings = {"hash_s": hash_s, "cache_io_s": time.perf_counter() - t0}
+            return hit
+    out = _compute(dataset, spec, cost_rule, key, threads)
+    out.timings["hash_s"] = hash_s
+    if path is not None:
+        t0 = time.perf_counter()
+        _save(out, path)
+        out.timings["cache_io_s"] = time.perf_counter() - t0
+    return out

@@ -1,0 +1,75 @@
+"""Cost and memory of the streaming monitor, measured by counters (not timers).
+
+`work` counts the node positions the monitor computes; `memory` the doubles it holds.
+docs/engine.md states what they should be; these tests pin those statements down.
+"""
+
+import numpy as np
+import pytest
+
+import stlrob
+
+RNG = np.random.default_rng(0)
+
+
+def stream(formula, steps, signals=("x", "v")):
+    m = stlrob.compile(formula, signals=signals)
+    mon = m.online()
+    rows = RNG.normal(size=(steps, len(signals)))
+    checkpoints = {}
+    for t, row in enumerate(rows, 1):
+        mon.push(row)
+        if t in (1000, 2000, 4000, steps):
+            checkpoints[t] = (mon.work, mon.memory)
+    return checkpoints
+
+
+def per_step(cp, t0, t1):
+    return (cp[t1][0] - cp[t0][0]) / (t1 - t0)
+
+
+@pytest.mark.parametrize("formula", [
+    "G(x<1 & (!(v<2) -> F[1,5] v<2))",   # the paper's phi_run
+    "G(!(x > 0) -> F[1,5] x > 0)",      # phi_circle
+    "F[0,1000](x > 0)",                # a wide bounded window at the top
+    "G[0,10](x < 1) & (x > 0 U[0,20] v > 0)",
+    "G(x > 0 -> H[0,3] v > 0)",       # a past operator inside
+])
+def test_constant_work_and_bounded_memory(formula):
+    cp = stream(formula, 8000)
+    # Work per step does not grow with the trace length ...
+    assert per_step(cp, 4000, 8000) <= per_step(cp, 1000, 2000) * 1.05 + 1
+    # ... and memory stays bounded by the formula's horizon, not by the trace.
+    assert cp[8000][1] <= max(2 * cp[2000][1], 4096)
+
+
+def test_work_per_step_scales_with_nested_window_not_trace():
+    # Under an unbounded G, a nested F[0,w] is recomputed over its horizon each step.
+    small = stream("G(x > 0 -> F[0,10] v > 0)", 4000)
+    large = stream("G(x > 0 -> F[0,100] v > 0)", 4000)
+    ratio = per_step(large, 2000, 4000) / per_step(small, 2000, 4000)
+    assert 3 < ratio < 12
+
+
+def test_top_level_window_costs_the_same_for_any_width():
+    narrow = stream("F[0,10](x > 0)", 4000)
+    wide = stream("F[0,1000](x > 0)", 4000)
+    assert per_step(wide, 2000, 4000) == pytest.approx(per_step(narrow, 2000, 4000), abs=1)
+
+
+def test_nested_unbounded_future_grows_linearly():
+    # Documented limitation: an unbounded F under an unbounded F recomputes the whole
+    # frontier, so work per step grows with t (quadratic total) and memory with t.
+    cp = stream("F(x > 0 & F v > 0)", 4000)
+    assert per_step(cp, 2000, 4000) > 1.5 * per_step(cp, 1000, 2000)
+    assert cp[4000][1] > cp[1000][1]
+
+
+def test_reset_starts_over():
+    m = stlrob.compile("G(x<1 & (!(v<2) -> F[1,5] v<2))")
+    rows = RNG.normal(size=(50, 2))
+    mon = m.online()
+    first = [mon.push(r) for r in rows]
+    mon.reset()
+    assert mon.steps == 0 and mon.work == 0
+    assert [mon.push(r) for r in rows] == first
