@@ -21,7 +21,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 sanitize: $(STAMP)
-	$(BIN)/python -m pip install -q pybind11 cmeel-eigen ninja
+	$(BIN)/python -m pip install -q pybind11 cmeel-eigen ninja cmake
 	PATH=$(abspath $(BIN)):$$PATH tools/sanitize.sh
 
 bench: $(STAMP)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build the C++ core with AddressSanitizer + UBSan and run the stlrob tests against it.
 #   tools/sanitize.sh [pytest args...]      (default: the stlrob tests)
-# Uses the Python on PATH (with numpy, lark, pytest, hypothesis, pybind11, cmeel-eigen).
+# Uses the Python on PATH (with numpy, lark, pytest, hypothesis, pybind11, cmeel-eigen,
+# cmake, ninja); `make sanitize` provides them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 build=build/asan
@@ -21,5 +22,6 @@ export UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
 export STLROB_SANITIZED=1
 site=$("$py" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
 # -S skips .pth files (an editable install's import hook); site-packages goes on the path.
-LD_PRELOAD="$asan" PYTHONPATH="$build/pkg:$site" "$py" -S -m pytest -p no:cacheprovider -q \
-  "${@:-tests/test_semantics.py tests/test_parser.py tests/test_api.py}"
+tests=("$@")
+[ ${#tests[@]} -gt 0 ] || tests=(tests/test_semantics.py tests/test_engine.py tests/test_reference.py)
+LD_PRELOAD="$asan" PYTHONPATH="$build/pkg:$site" "$py" -S -m pytest -p no:cacheprovider -q "${tests[@]}"

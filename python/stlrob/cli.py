@@ -47,12 +47,12 @@ def _read_csv(text: str, name: str) -> Dict[str, np.ndarray]:
     header = [h.strip() for h in lines[0].split(",")]
     if any(not h for h in header):
         raise UserError(f"{name}: empty column name in the header row {lines[0]!r}")
+    if len(lines) == 1:
+        raise UserError(f"{name}: empty trajectory (only a header row)")
     try:
         data = np.loadtxt(io.StringIO("\n".join(lines[1:])), delimiter=",", ndmin=2, dtype=np.float64)
     except ValueError as err:
         raise UserError(f"{name}: not a numeric CSV below the header: {err}") from None
-    if data.size == 0:
-        raise UserError(f"{name}: empty trajectory (only a header row)")
     if data.shape[1] != len(header):
         raise UserError(f"{name}: {len(header)} columns in the header but {data.shape[1]} in the rows")
     return {h: data[:, i] for i, h in enumerate(header)}
