@@ -24,11 +24,11 @@ from sdt.tasks import (  # noqa: E402
     RUN_SPEC,
     TASKS,
     get_task,
-    reference_robustness,
     relabel_circle,
     relabel_run,
     run_spec,
 )
+from sdt_spec_reference import reference_robustness  # noqa: E402
 
 PAPER_ORDER = [
     "AntRun", "BallRun", "DroneRun", "BallCircle", "CarCircle",
