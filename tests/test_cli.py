@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,9 @@ import pytest
 import stlrob
 
 PHI_RUN = "G(x < 1 & (!(v < 2) -> F[1,5] v < 2))"
-EXE = shutil.which("stlrob")
+# The command installed with this interpreter (a venv's bin/ need not be on PATH).
+_HERE = Path(sys.executable).with_name("stlrob")
+EXE = str(_HERE) if _HERE.is_file() else shutil.which("stlrob")
 pytestmark = pytest.mark.skipif(EXE is None, reason="the stlrob command is not installed")
 
 

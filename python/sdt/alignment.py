@@ -1,0 +1,81 @@
+"""Alignment sweep (paper Figure 3): evaluate a policy over a grid of target suffixes and
+target returns and plot the achieved suffix (the episode's robustness) and normalized
+reward against the target suffix, one curve per target return."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .evaluate import EvalConfig, EnvPool, load_policy, rollout, summarize
+from .tasks import get_task
+
+
+def default_grid(task, reward_range):
+    s = task.target_suffix
+    suffixes = [round(x, 4) for x in np.linspace(-2 * s, 4 * s, 7)]
+    lo, hi = reward_range
+    returns = [round(lo + f * (hi - lo), 1) for f in (0.5, 0.8, 1.0)]
+    return suffixes, returns
+
+
+def alignment_sweep(run, suffixes: Optional[Sequence[float]] = None, returns: Optional[Sequence[float]] = None,
+                    episodes: int = 10, seeds: Sequence[int] = (0,), workers: int = 2, out=None) -> dict:
+    policy = load_policy(run)
+    task = get_task(policy.meta["task"])
+    d_suffixes, d_returns = default_grid(task, policy.meta["reward_range"])
+    suffixes = list(suffixes or d_suffixes)
+    returns = list(returns or d_returns)
+    run = Path(run)
+    out = Path(out) if out else (run if run.is_dir() else run.parent) / "alignment"
+    out.mkdir(parents=True, exist_ok=True)
+    cells = []
+    n_parallel = max(1, min(episodes, 8 * workers))
+    with EnvPool(task.name, n_parallel, workers) as pool:
+        for R in returns:
+            for S in suffixes:
+                cfg = replace(EvalConfig(), target_return=float(R), target_suffix=float(S), workers=workers)
+                recs = []
+                for seed in seeds:
+                    for start in range(0, episodes, n_parallel):
+                        recs += rollout(policy, cfg, seed, pool, list(range(start, min(episodes, start + n_parallel))))
+                cells.append({"target_return": R, "target_suffix": S, "summary": summarize(recs)})
+    result = {"task": task.name, "algo": policy.algo.name, "cells": cells}
+    (out / "alignment.json").write_text(json.dumps(result, indent=2))
+    result["png"] = str(plot(result, out / "alignment.png"))
+    result["json"] = str(out / "alignment.json")
+    return result
+
+
+def plot(result: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(5, 6), sharex=True)
+    for R in sorted({c["target_return"] for c in result["cells"]}):
+        cells = sorted((c for c in result["cells"] if c["target_return"] == R), key=lambda c: c["target_suffix"])
+        x = np.array([c["target_suffix"] for c in cells])
+        for ax, key in ((top, "reward"), (bottom, "robustness")):
+            m = np.array([c["summary"][key] for c in cells])
+            s = np.array([c["summary"][f"{key}_std"] for c in cells])
+            ax.plot(x, m, marker="o", label=f"target return {R:g}")
+            ax.fill_between(x, m - s, m + s, alpha=0.2)
+    xs = sorted({c["target_suffix"] for c in result["cells"]})
+    bottom.plot(xs, xs, "k:", lw=1, label="achieved = target")
+    bottom.axhline(0, color="gray", lw=0.8, ls="--")
+    top.set_ylabel("normalized reward")
+    bottom.set_ylabel("achieved suffix (episode robustness)")
+    bottom.set_xlabel("target suffix")
+    top.set_title(f"{result['algo']} on {result['task']}")
+    top.legend(fontsize=7)
+    bottom.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,91 @@
+"""`sdt demo`: the project's main job, on a fresh machine with nothing to download.
+
+Collects the small dataset of one task with the scripted behaviour family, relabels it
+with stlrob, trains SDT (`cpu` scale) and BC-safe on it, evaluates both with the same
+evaluator and prints the paper's metrics side by side.  Finished steps are reused on a
+rerun (the dataset, the relabeling cache and complete runs), so an interrupted demo
+resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+
+def _done(run: Path, steps: int) -> bool:
+    ck = run / "checkpoint.pt"
+    if not ck.is_file():
+        return False
+    from .train import load_checkpoint
+
+    return int(load_checkpoint(ck)["step"]) >= steps
+
+
+def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int = 20,
+             seeds: Optional[Sequence[int]] = None, steps: Optional[int] = None, workers: int = 2,
+             fresh: bool = False) -> int:
+    from .data import dataset_path, load_dataset
+    from .evaluate import EvalConfig, evaluate, format_table
+    from .relabel import relabel
+    from .tasks import get_task
+    from .train import TrainConfig, train
+
+    t_start = time.perf_counter()
+    task = get_task(task)
+    seeds = tuple(seeds or (0, 1, 2))
+    out = Path(out) / task.name
+    timings = {}
+
+    # 1. Data: the small preset, collected once (resumable) and cached.
+    t0 = time.perf_counter()
+    if not dataset_path(task.name, "small").is_file():
+        from .collect import collect
+
+        print(f"[1/4] collecting the small {task.name} dataset ...", flush=True)
+        collect(task.name, preset="small", workers=workers, seed=0)
+    ds = load_dataset(task.name, preset="small")
+    rl = relabel(ds)
+    timings["data"] = time.perf_counter() - t0
+    print(f"[1/4] data: {ds.num_episodes} episodes, {ds.num_transitions} steps, "
+          f"{100 * rl.satisfaction:.1f}% satisfy {rl.spec}", flush=True)
+
+    # 2-3. SDT and BC-safe, same data, resumed or reused when already trained.
+    results = []
+    for algo in ("sdt", "bc-safe"):
+        cfg = TrainConfig(task=task.name, algo=algo, data_preset="small", run_dir=str(out / algo), steps=steps if algo == "sdt" else None)
+        cfg = cfg.resolved()
+        run = Path(cfg.run_dir)
+        if fresh and run.exists():
+            shutil.rmtree(run)
+        t0 = time.perf_counter()
+        if not _done(run, cfg.steps):
+            step = "[2/4]" if algo == "sdt" else "[3/4]"
+            print(f"{step} training {algo} ({cfg.steps} steps, batch {cfg.batch_size}) ...", flush=True)
+            cfg.resume = (run / "checkpoint.pt").is_file()
+            train(cfg, data=(task, ds, rl))
+        timings[f"train {algo}"] = time.perf_counter() - t0
+
+    # 4. Evaluation: Algorithm 1, seeds x episodes.
+    for algo in ("sdt", "bc-safe"):
+        t0 = time.perf_counter()
+        print(f"[4/4] evaluating {algo}: {len(seeds)} seeds x {episodes} episodes ...", flush=True)
+        res = evaluate(out / algo, EvalConfig(episodes=episodes, seeds=seeds, workers=workers))
+        (out / algo / "eval-fixed.json").write_text(json.dumps(res, indent=2))
+        results.append({"name": "SDT" if algo == "sdt" else "BC-safe", "summary": res["summary"]})
+        timings[f"eval {algo}"] = time.perf_counter() - t0
+
+    print()
+    print(format_table(results, title=f"{task.name}, small dataset, cpu scale (normalized reward: "
+                                      f"safe episodes of the data span {rl.reward_min:.0f}-{rl.reward_max:.0f})"))
+    sdt, bc = results[0]["summary"], results[1]["summary"]
+    verdict = ("SDT beats BC-safe" if (sdt["rate"] >= bc["rate"] and sdt["reward"] > bc["reward"] + 0.05)
+               or sdt["rate"] > bc["rate"] + 0.1 else "SDT does not clearly beat BC-safe here")
+    total = time.perf_counter() - t_start
+    print(f"\n{verdict}.  Wall time {total / 60:.1f} min (" +
+          ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()) + f").  Runs in {out}")
+    (out / "demo.json").write_text(json.dumps({"results": results, "timings": timings, "wall_s": total}, indent=2))
+    return 0

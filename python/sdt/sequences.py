@@ -1,0 +1,130 @@
+"""Model inputs from a relabeled dataset: normalization and K-step training windows.
+
+Conventions (docs/sdt.md): step t of an episode is the transition (s_t, a_t, r_t, s_{t+1});
+the specification's signals are sampled on s_{t+1} (as the env's cost), so `prefix[t]` and
+`suffix[t]` of the relabeling cover the consequences of a_0..a_t and a_t..a_{T-1}. When
+the policy chooses a_t it has seen s_0..s_t, so its prefix token is `prefix[t-1]` (the
+robustness of what its past actions caused; +clip at t = 0, the empty past) and its
+suffix token `suffix[t]` (what its action and the following ones are to achieve).
+Robustness is multiplied by `rob_scale` (observation units are small) and clipped to
+[-clip, clip]; returns and costs to go are divided by per-dataset scales.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Dict, Optional
+
+import numpy as np
+import torch
+
+ACTION_LIMIT = 0.995  # dataset actions are clipped into the open interval of tanh
+
+
+@dataclass
+class Normalizer:
+    """Everything needed to turn raw observations and targets into model inputs."""
+
+    state_mean: list
+    state_std: list
+    return_scale: float
+    cost_scale: float
+    rob_scale: float = 10.0
+    clip: float = 10.0
+
+    def states(self, obs: np.ndarray) -> np.ndarray:
+        return ((obs - np.asarray(self.state_mean)) / np.asarray(self.state_std)).astype(np.float32)
+
+    def robustness(self, rho) -> np.ndarray:
+        return np.clip(np.asarray(rho, dtype=np.float64) * self.rob_scale, -self.clip, self.clip).astype(np.float32)
+
+    def returns(self, r) -> np.ndarray:
+        return (np.asarray(r, dtype=np.float64) / self.return_scale).astype(np.float32)
+
+    def costs(self, c) -> np.ndarray:
+        return (np.asarray(c, dtype=np.float64) / self.cost_scale).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def fit(dataset, relabeled) -> "Normalizer":
+        obs = dataset.observations.astype(np.float64)
+        std = obs.std(axis=0)
+        return Normalizer(
+            state_mean=obs.mean(axis=0).tolist(),
+            state_std=np.where(std > 1e-6, std, 1.0).tolist(),
+            return_scale=float(max(np.max(np.abs(relabeled.episode_return)), 1.0)),
+            cost_scale=float(max(np.max(relabeled.episode_cost), 1.0)),
+        )
+
+
+def shifted_prefix(prefix: np.ndarray, starts: np.ndarray, empty: float) -> np.ndarray:
+    """prefix[t-1] within each episode, `empty` at each episode's first step."""
+    out = np.empty_like(prefix)
+    out[1:] = prefix[:-1]
+    out[starts] = empty
+    return out
+
+
+def reward_prefix(rewards: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Sum of the rewards before step t within its episode (paper Appendix C)."""
+    cum = np.cumsum(rewards, dtype=np.float64)
+    before = cum - rewards
+    episode_offset = np.repeat(before[starts], lengths)
+    return before - episode_offset
+
+
+class Sequences:
+    """Per-step model inputs of a dataset and a sampler of K-step windows.
+
+    `episodes` (optional boolean mask over episodes) restricts sampling, e.g. to the
+    satisfying episodes for BC-safe.  A window ends at a uniformly drawn step and reaches
+    back up to K steps within the episode, left-padded as at evaluation time.
+    """
+
+    def __init__(self, dataset, relabeled, norm: Normalizer, episodes: Optional[np.ndarray] = None):
+        self.norm = norm
+        starts = np.asarray(dataset.episode_starts, dtype=np.int64)
+        lengths = np.asarray(dataset.episode_lengths, dtype=np.int64)
+        self.states = norm.states(dataset.observations)
+        self.actions = np.clip(dataset.actions, -ACTION_LIMIT, ACTION_LIMIT).astype(np.float32)
+        self.cond: Dict[str, np.ndarray] = {
+            "suffix": norm.robustness(relabeled.suffix),
+            "prefix": shifted_prefix(norm.robustness(relabeled.prefix), starts, norm.clip),
+            "rtg": norm.returns(relabeled.returns_to_go),
+            "ctg": norm.costs(relabeled.cost_to_go),
+            "reward_prefix": norm.returns(reward_prefix(dataset.rewards.astype(np.float64), starts, lengths)),
+        }
+        episode_of_step = np.repeat(np.arange(len(starts)), lengths)
+        self.timesteps = (np.arange(len(episode_of_step)) - starts[episode_of_step]).astype(np.int64)
+        self.episode_start = starts[episode_of_step]  # (N,) first row of each row's episode
+        keep = np.ones(len(starts), dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool)
+        self.rows = np.flatnonzero(keep[episode_of_step])  # the steps windows may end at
+        if len(self.rows) == 0:
+            msg = "no episodes to train on (e.g. BC-safe on a dataset without satisfying episodes)"
+            raise ValueError(msg)
+
+    def sample(self, rng: np.random.Generator, batch: int, K: int, tokens) -> Dict[str, torch.Tensor]:
+        end = self.rows[rng.integers(0, len(self.rows), size=batch)]  # (B,)
+        idx = end[:, None] - np.arange(K - 1, -1, -1)[None, :]  # (B, K), oldest first
+        valid = idx >= self.episode_start[end][:, None]
+        idx = np.where(valid, idx, end[:, None])  # padding reads a real row, then is masked
+        out = {
+            "states": torch.from_numpy(np.where(valid[..., None], self.states[idx], 0.0).astype(np.float32)),
+            "actions": torch.from_numpy(np.where(valid[..., None], self.actions[idx], 0.0).astype(np.float32)),
+            "timesteps": torch.from_numpy(np.where(valid, self.timesteps[idx], 0)),
+            "valid": torch.from_numpy(valid),
+            "cond": {t: torch.from_numpy(np.where(valid, self.cond[t][idx], 0.0).astype(np.float32)) for t in tokens},
+        }
+        return out
+
+    def sample_steps(self, rng: np.random.Generator, batch: int, tokens) -> Dict[str, torch.Tensor]:
+        """Single steps (K = 1) for MLP policies."""
+        rows = self.rows[rng.integers(0, len(self.rows), size=batch)]
+        cond = np.stack([self.cond[t][rows] for t in tokens], axis=1) if tokens else None
+        return {
+            "states": torch.from_numpy(self.states[rows]),
+            "actions": torch.from_numpy(self.actions[rows]),
+            "cond": None if cond is None else torch.from_numpy(cond.astype(np.float32)),
+        }

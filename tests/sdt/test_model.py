@@ -1,0 +1,203 @@
+"""SDT model, training windows, trainer and evaluator."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sdt.evaluate import EvalConfig, evaluate, load_policy, suffix_schedule
+from sdt.model import DecisionTransformer, ModelConfig, sample_tanh_gaussian, sdt_loss, tanh_gaussian_log_prob
+from sdt.relabel import relabel
+from sdt.sequences import Normalizer, Sequences, reward_prefix, shifted_prefix
+from sdt.tasks import get_task
+from sdt.train import ALGOS, TrainConfig, load_checkpoint, train
+from sdt_testdata import synthetic_dataset
+
+torch.set_num_threads(1)
+
+
+def tiny_model(tokens=("suffix", "prefix", "rtg"), dropout=0.0):
+    return DecisionTransformer(ModelConfig(state_dim=3, act_dim=2, tokens=tokens, context=4, embed=16,
+                                           layers=2, heads=2, dropout=dropout, max_timestep=50))
+
+
+def random_inputs(B=3, K=4, tokens=("suffix", "prefix", "rtg"), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cond = {k: torch.randn(B, K, generator=g) for k in tokens}
+    return (cond, torch.randn(B, K, 3, generator=g), torch.rand(B, K, 2, generator=g) * 2 - 1,
+            torch.arange(K).repeat(B, 1), torch.ones(B, K, dtype=torch.bool))
+
+
+def test_causal_the_action_at_t_sees_nothing_after_its_state():
+    model = tiny_model().eval()
+    cond, s, a, ts, valid = random_inputs()
+    mean, _ = model(cond, s, a, ts, valid)
+    a2, s2 = a.clone(), s.clone()
+    a2[:, 2:] = 0.7  # a_t itself and everything later
+    s2[:, 3:] = -5.0
+    cond2 = {k: v.clone() for k, v in cond.items()}
+    cond2["suffix"][:, 3:] = 9.0
+    mean2, _ = model(cond2, s2, a2, ts, valid)
+    torch.testing.assert_close(mean[:, :3], mean2[:, :3])
+    assert not torch.allclose(mean[:, 3], mean2[:, 3])  # step 3 does see its own state and tokens
+
+
+def test_left_padding_is_invisible():
+    model = tiny_model().eval()
+    cond, s, a, ts, valid = random_inputs()
+    valid[:, :2] = False
+    mean, _ = model(cond, s, a, ts, valid)
+    s[:, :2], a[:, :2] = 100.0, -1.0
+    for v in cond.values():
+        v[:, :2] = 50.0
+    mean2, _ = model(cond, s, a, ts, valid)
+    torch.testing.assert_close(mean[:, 2:], mean2[:, 2:])
+
+
+def test_tanh_gaussian_log_prob_matches_torch_transformed_distribution():
+    mean, log_std = torch.tensor([[0.3, -1.2]]), torch.tensor([[-0.5, 0.2]])
+    a = torch.tensor([[0.5, -0.9]])
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()), [torch.distributions.TanhTransform()])
+    expected = dist.log_prob(a).sum(-1)
+    torch.testing.assert_close(tanh_gaussian_log_prob(mean, log_std, a), expected, atol=1e-5, rtol=1e-5)
+    torch.manual_seed(0)
+    sample, logp = sample_tanh_gaussian(mean.repeat(5, 1), log_std.repeat(5, 1))
+    torch.testing.assert_close(logp, dist.log_prob(sample).sum(-1).reshape(-1), atol=1e-4, rtol=1e-4)
+
+
+def test_loss_learns_a_conditioned_mapping():
+    # Actions are a function of the suffix token: the model must learn to read it.
+    torch.manual_seed(0)
+    model = tiny_model(tokens=("suffix",))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for step in range(300):
+        cond = {"suffix": torch.randn(32, 4)}
+        s = torch.randn(32, 4, 3)
+        a = torch.tanh(torch.stack([cond["suffix"], -cond["suffix"]], -1)) * 0.9
+        batch = {"cond": cond, "states": s, "actions": a, "timesteps": torch.arange(4).repeat(32, 1),
+                 "valid": torch.ones(32, 4, dtype=torch.bool)}
+        loss, stats = sdt_loss(model, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = stats["nll"] if first is None else first
+    assert stats["nll"] < first - 2.0
+    # The temperature moves towards the target entropy (-act_dim).
+    assert stats["temperature"] != pytest.approx(0.1)
+
+
+def test_shifted_prefix_and_reward_prefix():
+    starts, lengths = np.array([0, 3]), np.array([3, 2])
+    p = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    np.testing.assert_array_equal(shifted_prefix(p, starts, 9.0), [9, 1, 2, 9, 4])
+    r = np.array([1.0, 2.0, 3.0, 10.0, 20.0])
+    np.testing.assert_array_equal(reward_prefix(r, starts, lengths), [0, 1, 3, 0, 10])
+
+
+def test_windows_are_left_padded_within_episodes():
+    ds = synthetic_dataset(lengths=(3, 6))
+    rl = relabel(ds, cache=False)
+    seqs = Sequences(ds, rl, Normalizer.fit(ds, rl))
+    b = seqs.sample(np.random.default_rng(0), 64, 4, ("suffix", "prefix", "rtg"))
+    valid, ts = b["valid"].numpy(), b["timesteps"].numpy()
+    for v, t in zip(valid, ts):
+        n = v.sum()
+        assert v[-n:].all() and not v[:-n].any()  # padding on the left only
+        np.testing.assert_array_equal(np.diff(t[-n:]), 1)  # consecutive steps of one episode
+        assert n == min(4, t[-1] + 1)  # as much history as the episode has, up to K
+    # The conditioning values are the relabeling's, scaled.
+    norm = seqs.norm
+    np.testing.assert_allclose(seqs.cond["suffix"], norm.robustness(rl.suffix))
+    np.testing.assert_allclose(seqs.cond["rtg"], rl.returns_to_go / norm.return_scale, rtol=1e-6)
+
+
+def test_bc_safe_samples_only_satisfying_episodes():
+    ds = synthetic_dataset(lengths=(5,) * 20, violation_rate=0.2, seed=3)
+    rl = relabel(ds, cache=False)
+    assert 0 < rl.satisfied.sum() < len(rl.satisfied)
+    seqs = Sequences(ds, rl, Normalizer.fit(ds, rl), episodes=rl.satisfied)
+    ep = np.repeat(np.arange(20), 5)
+    assert set(ep[seqs.rows]) == set(np.flatnonzero(rl.satisfied))
+
+
+def _tiny_cfg(tmp_path, **kw):
+    return TrainConfig(task="BallRun", algo=kw.pop("algo", "sdt"), run_dir=str(tmp_path / "run"), steps=kw.pop("steps", 12),
+                       batch_size=8, log_every=4, checkpoint_every=6, **kw)
+
+
+@pytest.fixture
+def tiny_data():
+    ds = synthetic_dataset(lengths=(20, 30, 25), seed=1, violation_rate=0.0)  # all satisfy the spec
+    return get_task("BallRun"), ds, relabel(ds, cache=False)
+
+
+def test_resume_continues_exactly(tmp_path, tiny_data):
+    full = train(_tiny_cfg(tmp_path / "a"), data=tiny_data, progress=False)
+    train(_tiny_cfg(tmp_path / "b", steps=6), data=tiny_data, progress=False)
+    resumed = train(_tiny_cfg(tmp_path / "b", resume=True), data=tiny_data, progress=False)
+    a, b = load_checkpoint(full / "checkpoint.pt"), load_checkpoint(resumed / "checkpoint.pt")
+    assert a["step"] == b["step"] == 12
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
+    import csv
+
+    logs = [list(csv.DictReader((r / "metrics.csv").open())) for r in (full, resumed)]
+    assert [int(r["step"]) for r in logs[0]] == [4, 8, 12]
+    assert [int(r["step"]) for r in logs[1]] == [4, 6, 8, 12]  # the interrupted run logged step 6
+    assert logs[0][-1]["nll"] == logs[1][-1]["nll"]  # same losses after the resume
+
+
+def test_refuses_to_overwrite_a_run(tmp_path, tiny_data):
+    train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    with pytest.raises(FileExistsError):
+        train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+
+
+def test_checkpoint_holds_only_tensors_and_plain_data(tmp_path, tiny_data):
+    run = train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    ck = torch.load(run / "checkpoint.pt", weights_only=True)  # raises on pickled objects
+    meta = json.loads(ck["meta"])
+    assert meta["algo"]["name"] == "sdt" and meta["task"] == "BallRun"
+    assert json.loads((run / "config.json").read_text())["train"]["steps"] == 2
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_every_algorithm_trains_and_loads(tmp_path, tiny_data, algo):
+    run = train(_tiny_cfg(tmp_path, algo=algo, steps=3), data=tiny_data, progress=False)
+    policy = load_policy(run)
+    assert policy.algo.name == algo
+
+
+def test_suffix_schedules():
+    np.testing.assert_array_equal(suffix_schedule("fixed", 0.5, 4), [0.5] * 4)
+    np.testing.assert_allclose(suffix_schedule("linear", 0.3, 4), [0.0, 0.1, 0.2, 0.3])
+    stats = {"mean": [0.1, 0.2], "max": [0.3, 0.4]}
+    np.testing.assert_array_equal(suffix_schedule("mean", 9, 4, stats), [0.1, 0.2, 0.2, 0.2])
+    with pytest.raises(ValueError, match="needs"):
+        suffix_schedule("max", 9, 4, {})
+    with pytest.raises(ValueError, match="unknown schedule"):
+        suffix_schedule("bogus", 9, 4)
+
+
+def test_evaluation_records_match_an_offline_recomputation(tmp_path, tiny_data):
+    """Two real BallRun episodes; the metrics must agree with stlrob and the task's rule
+    applied to what the rollout saw."""
+    import stlrob
+
+    run = train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    res = evaluate(run, EvalConfig(episodes=2, seeds=(0,), workers=1))
+    assert [r["episode"] for r in res["episodes"]] == [0, 1]
+    for r in res["episodes"]:
+        assert r["length"] == 100  # BallRun episodes run to the time limit
+        assert r["satisfied"] == (r["robustness"] > 0)
+        lo, hi = json.loads((run / "config.json").read_text())["reward_range"]
+        assert r["normalized_return"] == pytest.approx((r["return"] - lo) / (hi - lo))
+    s = res["summary"]
+    assert s["episodes"] == 2 and 0 <= s["rate"] <= 1 and 0 <= s["monitor_share"] < 1
+    # Rollouts are reproducible for a seed.
+    again = evaluate(run, EvalConfig(episodes=2, seeds=(0,), workers=1))
+    assert [r["return"] for r in again["episodes"]] == [r["return"] for r in res["episodes"]]
+    assert stlrob.compile(get_task("BallRun").spec).signals == ("bndry", "vel")
