@@ -128,6 +128,31 @@ def cmd_demo(args) -> int:
                     steps=args.steps, workers=args.workers, fresh=args.fresh)
 
 
+def cmd_experiment(args) -> int:
+    from . import experiments as ex
+
+    kw = dict(root=Path(args.results), runs=Path(args.runs))
+    tasks = _parse_list(args.tasks, str)
+    if args.name == "alignment":
+        print(f"wrote {ex.run_alignment(args.scale, tasks=tasks, episodes=args.episodes or 5, **kw)}")
+        return 0
+    if args.name == "data":
+        print(f"wrote {ex.run_data(args.scale, root=kw['root'], tasks=tasks)}")
+        return 0
+    plan = ex.make_plan(args.name, args.scale, tasks=tasks, methods=_parse_list(args.methods, str),
+                        seeds=_parse_list(args.seeds, int), **kw)
+    pending = plan.pending()
+    print(f"{args.name} ({args.scale}): {len(plan.cells)} cells, {len(plan.cells) - len(pending)} done, "
+          f"{len(pending)} to run -> {plan.out}", flush=True)
+    if not args.report_only:
+        ex.run_plan(plan, workers=args.workers, threads=args.threads)
+    path = ex.report(plan)
+    if args.name == "predicate-scaling":
+        path.write_text(path.read_text() + "\n\n## Table 3\n\n" + ex.predicate_scaling_table(plan) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
 def register(sub, add) -> None:
     """Add the model subcommands to the `sdt` parser (`add` is sdt.cli._add)."""
     p = add(sub, "train", cmd_train, "train SDT or a baseline on an offline dataset")
@@ -143,6 +168,20 @@ def register(sub, add) -> None:
     p.add_argument("--seeds", default="0")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="output directory (default RUN/alignment)")
+    from .experiments import EXPERIMENTS
+
+    p = add(sub, "experiment", cmd_experiment, "run one of the paper's experiments (resumable grid) and report it")
+    p.add_argument("name", choices=EXPERIMENTS)
+    p.add_argument("--scale", default="cpu", choices=("cpu", "paper"), help="budget preset (paper: for a GPU)")
+    p.add_argument("--workers", type=int, default=2, help="cells trained in parallel (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
+    p.add_argument("--tasks", default=None, help="comma-separated subset of tasks")
+    p.add_argument("--methods", default=None, help="comma-separated subset of methods")
+    p.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2)")
+    p.add_argument("--episodes", type=int, default=None, help="alignment: episodes per grid point")
+    p.add_argument("--results", default="results", help="results root (default results/)")
+    p.add_argument("--runs", default="runs", help="training runs root (default runs/)")
+    p.add_argument("--report-only", action="store_true", help="only rebuild the report from finished cells")
     p = add(sub, "demo", cmd_demo, "the main job: data, SDT and BC-safe on one task, in minutes on a CPU")
     p.add_argument("--task", default="BallRun")
     p.add_argument("--out", default="runs/demo", help="run directory root (default runs/demo)")

@@ -62,6 +62,10 @@ def load_policy(path, device: str = "cpu"):
     norm = Normalizer(**meta["normalizer"])
     if algo.kind == "transformer":
         model = DecisionTransformer(ModelConfig(**meta["model"]))
+    elif algo.kind == "agent":
+        from .train import AGENTS
+
+        model = AGENTS[algo.name](meta["dims"]["state"], meta["dims"]["action"], meta["train"]["scale"], None)
     else:
         model = MLPPolicy(meta["dims"]["state"], meta["dims"]["action"], cond_dim=len(algo.tokens))
     model.load_state_dict(ck["model"])
@@ -86,6 +90,8 @@ class Policy:
     @torch.no_grad()
     def act(self, h: "Histories", rows: np.ndarray, t: int, generator: torch.Generator, deterministic: bool):
         """Actions of episodes `rows` at step t (all at the same step)."""
+        if self.algo.kind == "agent":
+            return self.model.act(torch.from_numpy(self.norm.states(h.obs[rows, t])).to(self.device)).cpu().numpy()
         if self.algo.kind == "mlp":
             states = torch.from_numpy(self.norm.states(h.obs[rows, t])).to(self.device)
             cond = None
@@ -276,6 +282,8 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
                 h.cond[k][rows, t] = norm.costs(cfg.target_cost - cost_sum[rows])
             elif k == "reward_prefix":
                 h.cond[k][rows, t] = norm.returns(ret[rows])
+            elif k == "avg_reward":  # RvS: the target's mean reward over the remaining steps
+                h.cond[k][rows, t] = norm.returns((target_return - ret[rows]) / (T - t))
         actions = policy.act(h, rows, t, gen, cfg.deterministic)
         results = pool.step({int(i): a for i, a in zip(rows, actions)})
         for j, i in enumerate(rows):

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-CONDITIONS = ("suffix", "prefix", "rtg", "ctg", "reward_prefix")
+CONDITIONS = ("suffix", "prefix", "rtg", "ctg", "reward_prefix", "avg_reward")
 
 
 @dataclass
@@ -199,4 +199,6 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "paper": dict(embed=128, layers=3, heads=8, context=10, dropout=0.1),
     # A model that trains in minutes on 2 CPU cores (see docs/results.md).
     "cpu": dict(embed=64, layers=2, heads=4, context=10, dropout=0.0),
+    # For tests of the pipeline only.
+    "smoke": dict(embed=16, layers=1, heads=2, context=4, dropout=0.0),
 }

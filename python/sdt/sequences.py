@@ -99,6 +99,13 @@ class Sequences:
         episode_of_step = np.repeat(np.arange(len(starts)), lengths)
         self.timesteps = (np.arange(len(episode_of_step)) - starts[episode_of_step]).astype(np.int64)
         self.episode_start = starts[episode_of_step]  # (N,) first row of each row's episode
+        self.episode_end = (starts + lengths)[episode_of_step]  # (N,) one past its last row
+        self.rewards = dataset.rewards.astype(np.float32)
+        self.costs = relabeled.relabeled_cost.astype(np.float32)  # the relabeled (non-Markovian) cost
+        self.next_states = norm.states(dataset.next_observations)
+        self.terminals = dataset.terminals.astype(np.float32)
+        remaining = (self.episode_end - np.arange(len(episode_of_step))).astype(np.float64)
+        self.cond["avg_reward"] = norm.returns(relabeled.returns_to_go / remaining)  # RvS: mean future reward
         keep = np.ones(len(starts), dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool)
         self.rows = np.flatnonzero(keep[episode_of_step])  # the steps windows may end at
         if len(self.rows) == 0:
@@ -118,6 +125,18 @@ class Sequences:
             "cond": {t: torch.from_numpy(np.where(valid, self.cond[t][idx], 0.0).astype(np.float32)) for t in tokens},
         }
         return out
+
+    def sample_transitions(self, rng: np.random.Generator, batch: int) -> Dict[str, torch.Tensor]:
+        """(s, a, r, c', s', done) for value-based methods; c' is the relabeled cost."""
+        rows = self.rows[rng.integers(0, len(self.rows), size=batch)]
+        return {
+            "states": torch.from_numpy(self.states[rows]),
+            "actions": torch.from_numpy(self.actions[rows]),
+            "rewards": torch.from_numpy(self.rewards[rows]),
+            "costs": torch.from_numpy(self.costs[rows]),
+            "next_states": torch.from_numpy(self.next_states[rows]),
+            "dones": torch.from_numpy(self.terminals[rows]),
+        }
 
     def sample_steps(self, rng: np.random.Generator, batch: int, tokens) -> Dict[str, torch.Tensor]:
         """Single steps (K = 1) for MLP policies."""

@@ -22,12 +22,13 @@ import torch.nn.functional as F
 
 from .model import PRESETS, DecisionTransformer, MLPPolicy, ModelConfig, count_parameters, sdt_loss
 from .sequences import Normalizer, Sequences
+from . import dice as _dice, offline_rl as _offline_rl
 
 
 @dataclass(frozen=True)
 class Algo:
     name: str
-    kind: str  # "transformer" or "mlp"
+    kind: str  # "transformer", "mlp", or "agent" (its own networks and optimizers, see AGENTS)
     tokens: Tuple[str, ...]  # conditioning scalars, in token order
     stochastic: bool = True  # tanh-Gaussian with entropy (Eq. 4) or deterministic MSE
     safe_only: bool = False  # train on the episodes that satisfy the specification only
@@ -40,6 +41,21 @@ ALGOS: Dict[str, Algo] = {a.name: a for a in [
     Algo("sdt-no-suffix", "transformer", ("prefix", "rtg"), about="SDT without the suffix token"),
     Algo("sdt-no-both", "transformer", ("rtg",), about="SDT without prefix and suffix tokens"),
     Algo("bc-safe", "mlp", (), stochastic=False, safe_only=True, about="behaviour cloning of satisfying episodes"),
+    # Conditioned baselines (paper Section 5, Tables 1-2; issue 5).
+    Algo("cdt", "transformer", ("rtg", "ctg"), about="CDT: return- and cost-to-go of the relabeled cost"),
+    Algo("dt", "transformer", ("rtg",), stochastic=False, about="DT (Chen et al. 2021): return-to-go, MSE"),
+    Algo("dt-reward-prefix", "transformer", ("rtg", "reward_prefix"), stochastic=False,
+         about="DT with a reward-prefix token (paper Appendix C)"),
+    Algo("rvs-rc", "mlp", ("avg_reward", "ctg"), stochastic=False,
+         about="RvS-RC: MLP on state, average future reward and cost-to-go"),
+    Algo("rvs-rrho", "mlp", ("avg_reward", "suffix", "prefix"), stochastic=False,
+         about="RvS-Rrho: MLP on state, average future reward, prefix and suffix"),
+    # Constrained-optimization baselines on the relabeled cost, d = 0 (paper Section 5; issue 6).
+    Algo("bcq-lag", "agent", (), stochastic=False, about="BCQ-Lag: BCQ with cost critics and a PID Lagrangian"),
+    Algo("bear-lag", "agent", (), stochastic=False, about="BEAR-Lag: BEAR (MMD support constraint) with a PID Lagrangian"),
+    Algo("cpq", "agent", (), stochastic=False, about="CPQ: conservative cost critic on OOD actions (Xu et al. 2022)"),
+    Algo("coptidice", "agent", (), stochastic=False,
+         about="COptiDICE: stationary distribution correction with a cost upper bound (Lee et al. 2022)"),
 ]}
 
 
@@ -49,11 +65,13 @@ class TrainConfig:
 
     task: str = "BallRun"  # task name (see `sdt tasks`)
     algo: str = "sdt"  # one of ALGOS
-    scale: str = "cpu"  # model and budget preset: "cpu" (this machine) or "paper" (a GPU)
+    scale: str = "cpu"  # model and budget preset: "cpu" (this machine), "paper" (a GPU) or "smoke" (tests)
     data_preset: str = "default"  # dataset preset to load (see `sdt collect`)
     dataset: Optional[str] = None  # an HDF5 file (ours or DSRL's) instead of a preset
     data_dir: Optional[str] = None  # where datasets live (default $SDT_DATA_DIR or ~/.cache/sdt)
     spec_variant: str = "default"  # specification variant of the task
+    alpha_b: float = 1.0  # Run: scale of the boundary predicate (paper Table 3)
+    alpha_v: float = 1.0  # Run: scale of the velocity predicate (paper Table 3)
     run_dir: Optional[str] = None  # default runs/<task>/<algo>/seed<seed>
     steps: Optional[int] = None  # gradient steps (default from scale)
     batch_size: Optional[int] = None  # windows per step (default from scale)
@@ -90,9 +108,15 @@ class TrainConfig:
 # Budgets: `cpu` trains in minutes on 2 cores; `paper` is OSRL's CDT (for a GPU).
 SCALES = {
     "cpu": {"transformer": dict(steps=12000, batch_size=64, lr=3e-4, warmup=500),
-            "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0)},
+            "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0),
+            "agent": dict(steps=20000, batch_size=256, lr=1e-3, warmup=0)},
     "paper": {"transformer": dict(steps=200000, batch_size=2048, lr=1e-4, warmup=500),
-              "mlp": dict(steps=100000, batch_size=512, lr=1e-3, warmup=0)},
+              "mlp": dict(steps=100000, batch_size=512, lr=1e-3, warmup=0),
+              "agent": dict(steps=300000, batch_size=512, lr=1e-3, warmup=0)},
+    # A few steps of a tiny model: for tests of the pipeline, not for results.
+    "smoke": {"transformer": dict(steps=4, batch_size=4, lr=1e-3, warmup=1),
+              "mlp": dict(steps=4, batch_size=8, lr=1e-3, warmup=0),
+              "agent": dict(steps=4, batch_size=8, lr=1e-3, warmup=0)},
 }
 
 
@@ -107,11 +131,22 @@ def load_training_data(cfg: TrainConfig):
 
     task = get_task(cfg.task)
     ds = load_dataset(task.name, preset=cfg.data_preset, path=cfg.dataset, root=cfg.data_dir)
-    rl = relabel(ds, spec=task.spec_for(cfg.spec_variant))
+    rl = relabel(ds, spec=task.spec_for(cfg.spec_variant, alpha_b=cfg.alpha_b, alpha_v=cfg.alpha_v))
     return task, ds, rl
 
 
-def build_model(cfg: TrainConfig, algo: Algo, state_dim: int, act_dim: int, max_timestep: int):
+# Value-based agents (issue 6) register here: name -> builder(state_dim, act_dim, scale, seqs)
+# returning an nn.Module with `update(batch) -> stats` (one step on a batch of
+# `Sequences.sample_transitions`, optimizers included), `act(states) -> actions` and
+# `optimizer_state()` / `load_optimizer_state(d)` for exact resume.
+AGENTS: Dict[str, object] = {}
+AGENTS.update(_offline_rl.AGENTS)  # bcq-lag, bear-lag, cpq (sdt.offline_rl)
+AGENTS.update(_dice.AGENTS)  # coptidice (sdt.dice)
+
+
+def build_model(cfg: TrainConfig, algo: Algo, state_dim: int, act_dim: int, max_timestep: int, seqs=None):
+    if algo.kind == "agent":
+        return AGENTS[algo.name](state_dim, act_dim, cfg.scale, seqs), {}
     if algo.kind == "transformer":
         mcfg = ModelConfig(state_dim=state_dim, act_dim=act_dim, tokens=algo.tokens,
                            max_timestep=max_timestep, **PRESETS[cfg.scale])
@@ -120,6 +155,8 @@ def build_model(cfg: TrainConfig, algo: Algo, state_dim: int, act_dim: int, max_
 
 
 def loss_fn(model, algo: Algo, seqs: Sequences, rng: np.random.Generator, batch_size: int, device):
+    if algo.kind == "agent":
+        raise TypeError("agents update themselves; see train()")
     if algo.kind == "transformer":
         K = model.cfg.context
         batch = _to(seqs.sample(rng, batch_size, K, algo.tokens), device)
@@ -192,8 +229,9 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model, model_cfg = build_model(cfg, algo, ds.observations.shape[1], ds.actions.shape[1],
-                                   max_timestep=int(ds.episode_lengths.max()) + 1)
+                                   max_timestep=int(ds.episode_lengths.max()) + 1, seqs=seqs)
     model.to(device)
+    agent = algo.kind == "agent"
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
     no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -204,7 +242,10 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
     if cfg.resume:
         ck = load_checkpoint(ckpt_path)
         model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
+        if agent:
+            model.load_optimizer_state(ck["optimizer"])
+        else:
+            opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         _set_rng_state(rng, ck["numpy_rng"])
         torch.set_rng_state(ck["torch_rng"])
@@ -223,7 +264,8 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
 
     def save():
         atomic_torch_save({
-            "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            "model": model.state_dict(), "optimizer": model.optimizer_state() if agent else opt.state_dict(),
+            "scheduler": sched.state_dict(),
             "numpy_rng": _rng_state(rng), "torch_rng": torch.get_rng_state(), "step": step, "meta": json.dumps(meta, default=float),
         }, ckpt_path)
 
@@ -235,12 +277,15 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
     window: Dict[str, float] = {}  # sums of the loss statistics since the last metrics row
     count, t0, samples0 = 0, time.perf_counter(), 0
     while step < cfg.steps:
-        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda"):
-            loss, stats = loss_fn(model, algo, seqs, rng, cfg.batch_size, device)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        if agent:
+            stats = model.update(_to(seqs.sample_transitions(rng, cfg.batch_size), device))
+        else:
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda"):
+                loss, stats = loss_fn(model, algo, seqs, rng, cfg.batch_size, device)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
         sched.step()
         step += 1
         samples0 += cfg.batch_size

@@ -1,0 +1,53 @@
+"""The experiment runner: a tiny grid end to end, resume by skipping finished cells."""
+
+import json
+
+import pytest
+
+from sdt import experiments as ex
+from sdt.data import dataset_path, write_dataset
+from sdt_testdata import synthetic_dataset
+
+
+@pytest.fixture
+def data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("SDT_DATA_DIR", str(tmp_path / "data"))
+    ds = synthetic_dataset(lengths=(30, 40, 35, 25), seed=2, violation_rate=0.0)
+    write_dataset(ds, dataset_path("BallRun", "smoke"))
+    return tmp_path
+
+
+def test_grids_cover_the_paper():
+    t2 = ex.make_plan("table2")
+    reach = {c.method for c in t2.cells if c.task in ex.REACH_TASKS}
+    assert reach == set(ex.COST_FREE)  # Reach: only methods that need no cost
+    assert {c.task for c in t2.cells} == set(ex.ALL_TASKS)
+    assert len({c.seed for c in t2.cells}) == 3
+    suffix = ex.make_plan("ablation-suffix")
+    assert {c.run_name() for c in suffix.cells} <= {c.run_name() for c in t2.cells}  # same SDT runs
+    scaling = ex.make_plan("predicate-scaling")
+    assert len({c.run_name() for c in scaling.cells}) == 3 * 3 * 5
+
+
+def test_runner_trains_evaluates_skips_and_reports(data_dir):
+    plan = ex.make_plan("ablation-suffix", "smoke", root=data_dir / "results", runs=data_dir / "runs",
+                        tasks=["BallRun"], methods=["sdt (fixed)", "sdt (linear)"])
+    assert len(plan.pending()) == 2
+    ex.run_plan(plan, workers=1, progress=False)
+    assert plan.pending() == []
+    results = ex.load_results(plan)
+    assert {r["cell"]["method"] for r in results} == {"sdt (fixed)", "sdt (linear)"}
+    assert len({r["run_dir"] for r in results}) == 1  # one training run serves both schedules
+    assert results[0]["config"]["schedule"] in ("fixed", "linear")
+    first = {r["finished"] for r in results}
+    ex.run_plan(plan, workers=1, progress=False)  # nothing left: nothing is redone
+    assert {r["finished"] for r in ex.load_results(plan)} == first
+    text = ex.report(plan).read_text()
+    assert "sdt (fixed)" in text and "2 of 2 cells finished" in text
+
+
+def test_mark_safe_follows_the_paper():
+    rows = {"bc-safe": {"rate": 0.5, "reward": 0.4}, "a": {"rate": 0.6, "reward": 0.3},
+            "b": {"rate": 0.9, "reward": 0.5}, "c": {"rate": 0.4, "reward": 2.0}}
+    safe, best = ex.mark_safe(rows)
+    assert safe == {"a", "b"} and best == "b"
