@@ -20,12 +20,13 @@ using Rows = py::array_t<double, py::array::c_style | py::array::forcecast>;
 using NodeTuple = std::tuple<int, int, int, int, double, int, int64_t, int64_t>;
 
 std::shared_ptr<const Program> make_program(const std::vector<NodeTuple>& nodes, int n_columns, int boundary,
-                                            bool strict_until, double rho_max) {
+                                            bool strict_until, double rho_max, bool check_nan) {
   auto prog = std::make_shared<Program>();
   prog->n_columns = n_columns;
   prog->options.boundary = boundary == 1 ? Boundary::Pad : Boundary::Clip;
   prog->options.strict_until = strict_until;
   prog->options.rho_max = rho_max;
+  prog->options.check_nan = check_nan;
   for (const auto& [op, lhs, rhs, column, value, agg, lo, hi] : nodes) {
     if (op < 0 || op > static_cast<int>(Op::SinceInf)) throw std::invalid_argument("unknown op code");
     Node nd;
@@ -53,8 +54,9 @@ Trace as_trace(const Rows& rows, int64_t n_columns) {
 
 class PyMonitor {
  public:
-  PyMonitor(const std::vector<NodeTuple>& nodes, int n_columns, int boundary, bool strict_until, double rho_max)
-      : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max)), pool_(prog_) {}
+  PyMonitor(const std::vector<NodeTuple>& nodes, int n_columns, int boundary, bool strict_until, double rho_max,
+            bool check_nan)
+      : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max, check_nan)), pool_(prog_) {}
 
   py::array_t<double> run(int what, const Rows& rows) {
     const Trace tr = as_trace(rows, prog_->n_columns);
@@ -131,8 +133,10 @@ void register_monitor(py::module_& m) {
   });
 
   py::class_<PyMonitor>(m, "Monitor")
-      .def(py::init<const std::vector<NodeTuple>&, int, int, bool, double>(), py::arg("nodes"),
-           py::arg("n_columns"), py::arg("boundary"), py::arg("strict_until"), py::arg("rho_max"))
+      .def(py::init<const std::vector<NodeTuple>&, int, int, bool, double, bool>(), py::arg("nodes"),
+           py::arg("n_columns"), py::arg("boundary"), py::arg("strict_until"), py::arg("rho_max"),
+           py::arg("check_nan") = true,
+           "check_nan=False: no NaN errors; NaN signal values and NaN arithmetic results are read as 0")
       .def("run", &PyMonitor::run, py::arg("what"), py::arg("rows"),
            "what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns) float64")
       .def("batch", &PyMonitor::batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("threads"),

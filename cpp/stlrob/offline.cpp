@@ -47,6 +47,12 @@ int64_t first_nan(const double* x, int64_t n) {
   return -1;
 }
 
+// check_nan == false: NaNs become 0 (from index `from` on), see Options::check_nan.
+void zero_nans(double* x, int64_t from, int64_t n) {
+  for (int64_t i = std::max<int64_t>(from, 0); i < n; ++i)
+    if (std::isnan(x[i])) x[i] = 0.0;
+}
+
 }  // namespace
 
 Evaluator::Evaluator(std::shared_ptr<const Program> program) : prog_(std::move(program)) {
@@ -158,7 +164,10 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
           case Op::Min: bad = fused_column(col, st, T, dst, [c](double v) { return std::min(v, c); }); break;
           default: bad = fused_column(col, st, T, dst, [c](double v) { return std::max(v, c); });
         }
-        if (bad >= 0) throw NanError(std::isnan(col[bad * st]) ? xi : k, bad);
+        if (bad >= 0) {
+          if (opt.check_nan) throw NanError(std::isnan(col[bad * st]) ? xi : k, bad);
+          zero_nans(dst, bad, T);
+        }
         std::fill_n(out, P, out[P]);
         std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
         continue;
@@ -180,7 +189,10 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
           const double* col = trace.data + nd.column;
           const int64_t stride = trace.cols;
           const int64_t bad = fused_column(col, stride, T, out + P, [](double v) { return v; });
-          if (bad >= 0) throw NanError(k, bad);
+          if (bad >= 0) {
+            if (opt.check_nan) throw NanError(k, bad);
+            zero_nans(out + P, bad, T);
+          }
           std::fill_n(out, P, out[P]);
           std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
           break;
@@ -225,7 +237,10 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
       }
     }
     if (nd.op == Op::Add || nd.op == Op::Sub || nd.op == Op::Mul || nd.op == Op::Div) {
-      if (o.isNaN().any()) throw NanError(k, std::clamp<int64_t>(first_nan(out, M) - P, 0, T - 1));
+      if (o.isNaN().any()) {
+        if (opt.check_nan) throw NanError(k, std::clamp<int64_t>(first_nan(out, M) - P, 0, T - 1));
+        zero_nans(out, 0, M);
+      }
     }
   }
   if (root_out != nullptr && is_const(n - 1)) std::fill_n(root_out, M, prog.nodes[n - 1].value);
@@ -259,7 +274,7 @@ void Evaluator::prefix(const Trace& trace, double* out) {
   if (!prog_->has_future) {
     // Without future operators rho(s_0..s_t, 0, phi) only sees s_0 (the whole trace is
     // still evaluated once, so that a NaN anywhere is reported).
-    evaluate(trace);
+    if (prog_->options.check_nan) evaluate(trace);
     Trace first{trace.data, 1, trace.cols};
     const double* root = evaluate(first);
     std::fill_n(out, trace.rows, root[prog_->pad_front]);

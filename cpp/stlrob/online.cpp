@@ -217,8 +217,11 @@ void OnlineMonitor::compute(int32_t k, int64_t lo, int64_t hi, int64_t row) {
   const Buf* Y = nd.rhs >= 0 ? &buf_[nd.rhs] : nullptr;
   switch (nd.op) {
     case Op::Signal: {
-      const double v = sample_[nd.column];
-      if (std::isnan(v)) throw NanError(k, row);
+      double v = sample_[nd.column];
+      if (std::isnan(v)) {
+        if (opt.check_nan) throw NanError(k, row);
+        v = 0.0;  // see Options::check_nan
+      }
       std::fill_n(o, n, v);
       return;
     }
@@ -240,7 +243,10 @@ void OnlineMonitor::compute(int32_t k, int64_t lo, int64_t hi, int64_t row) {
       }
       if (nd.op != Op::Min && nd.op != Op::Max)
         for (int64_t i = 0; i < n; ++i)
-          if (std::isnan(o[i])) throw NanError(k, row);
+          if (std::isnan(o[i])) {
+            if (opt.check_nan) throw NanError(k, row);
+            o[i] = 0.0;
+          }
       return;
     }
     case Op::Future: {

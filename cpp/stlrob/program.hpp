@@ -51,6 +51,10 @@ struct Options {
   Boundary boundary = Boundary::Clip;
   bool strict_until = false;  // RTAMT's [t, t') instead of the paper's [t, t']
   double rho_max = std::numeric_limits<double>::infinity();
+  // true: a NaN read from a Signal or made by arithmetic throws NanError.  false (for
+  // nan="propagate", where the caller masks the outputs that depend on it): no error,
+  // and every such NaN is replaced by 0, so that none reaches the min/max kernels.
+  bool check_nan = true;
 };
 
 inline bool is_pointwise(Op op) { return op >= Op::Add && op <= Op::Max; }

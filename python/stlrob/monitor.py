@@ -9,7 +9,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from . import ast
+from . import ast, taint
 from .compiler import lower
 from .parser import parse
 
@@ -26,6 +26,7 @@ Trajectory = Union[np.ndarray, Mapping, Sequence]
 _SIGNAL, _SUFFIX, _PREFIX, _ROBUSTNESS = 0, 1, 2, -1
 _BOUNDARIES = ("clip", "pad")
 _UNTILS = ("nonstrict", "strict")
+_NANS = ("error", "propagate")
 
 
 class Monitor:
@@ -35,13 +36,16 @@ class Monitor:
     of signal name to 1-D array, or a NumPy structured array with named fields.
     """
 
-    def __init__(self, formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf):
+    def __init__(self, formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf, nan="error"):
         self.formula: ast.Formula = parse(formula)
         if boundary not in _BOUNDARIES:
             msg = f"boundary must be one of {_BOUNDARIES}, got {boundary!r}"
             raise ValueError(msg)
         if until not in _UNTILS:
             msg = f"until must be one of {_UNTILS}, got {until!r}"
+            raise ValueError(msg)
+        if nan not in _NANS:
+            msg = f"nan must be one of {_NANS}, got {nan!r}"
             raise ValueError(msg)
         rho_max = float(rho_max)
         if not rho_max > 0:
@@ -60,14 +64,26 @@ class Monitor:
                 msg = f"duplicate names in signals={list(signals)}"
                 raise ValueError(msg)
         self.signals: Tuple[str, ...] = signals
-        self.boundary, self.until, self.rho_max = boundary, until, rho_max
+        self.boundary, self.until, self.rho_max, self.nan = boundary, until, rho_max, nan
         program = lower(self.formula, signals, rho_max, until == "strict")
         self._labels = program.labels
-        self._core = _core.Monitor(program.nodes, len(signals), _BOUNDARIES.index(boundary), until == "strict", rho_max)
+        propagate = nan == "propagate"
+        self._core = _core.Monitor(program.nodes, len(signals), _BOUNDARIES.index(boundary), until == "strict", rho_max,
+                                   check_nan=not propagate)
+        # nan="propagate": the values come from the engine without NaN checks (NaNs read
+        # as 0); the taint monitor says which outputs depend on a NaN (stlrob/taint.py).
+        self._taint: Optional[Monitor] = None
+        if propagate:
+            formula, predicates = taint.taint_formula(self.formula, boundary, until)
+            if predicates:
+                self._taint = Monitor(formula, taint.signal_names(len(predicates)), boundary)
+                self._masks = taint.nan_masks(predicates, signals)
+                self._mask_row = taint.nan_mask_row(predicates, signals)
 
     def __repr__(self) -> str:
+        nan = "" if self.nan == "error" else f", nan={self.nan!r}"
         return (f"Monitor({str(self.formula)!r}, signals={self.signals}, boundary={self.boundary!r}, "
-                f"until={self.until!r}, rho_max={self.rho_max})")
+                f"until={self.until!r}, rho_max={self.rho_max}{nan})")
 
     # ------------------------------------------------------------------ one trajectory
     def signal(self, traj: Trajectory) -> np.ndarray:
@@ -92,7 +108,7 @@ class Monitor:
 
     def online(self) -> "OnlineMonitor":
         """A streaming monitor: push samples one at a time, get the prefix robustness."""
-        return OnlineMonitor(self)
+        return OnlineMonitor(self) if self._taint is None else _PropagatingOnlineMonitor(self)
 
     # ------------------------------------------------------------------ batches
     def signal_batch(self, trajs, lengths=None, threads: Optional[int] = None):
@@ -116,7 +132,10 @@ class Monitor:
     def robustness_batch(self, trajs, lengths=None, threads: Optional[int] = None) -> np.ndarray:
         """rho(phi, 0) of each trajectory: shape (number of trajectories,)."""
         rows, lengths, _ = self._batch_rows(trajs, lengths)
-        return self._call(self._core.batch, _ROBUSTNESS, rows, lengths, _threads(threads), offsets=lengths)
+        out = self._call(self._core.batch, _ROBUSTNESS, rows, lengths, _threads(threads), offsets=lengths)
+        if self._taint is not None:
+            self._mask_batch(out, _ROBUSTNESS, rows, lengths, threads)
+        return out
 
     # ------------------------------------------------------------------ internals
     def rows(self, traj: Trajectory) -> np.ndarray:
@@ -125,14 +144,26 @@ class Monitor:
 
     def _run(self, what: int, traj: Trajectory) -> np.ndarray:
         rows = self.rows(traj)
-        return self._call(self._core.run, what, rows)
+        out = self._call(self._core.run, what, rows)
+        if self._taint is not None:
+            masks = self._masks(rows)
+            if masks.any():
+                out[self._taint._core.run(what, masks) > 0] = math.nan
+        return out
 
     def _batch(self, what, trajs, lengths, threads):
         rows, lengths, as_list = self._batch_rows(trajs, lengths)
         out = self._call(self._core.batch, what, rows, lengths, _threads(threads), offsets=lengths)
+        if self._taint is not None:
+            self._mask_batch(out, what, rows, lengths, threads)
         if as_list:
             return np.split(out, np.cumsum(lengths)[:-1])
         return out
+
+    def _mask_batch(self, out, what, rows, lengths, threads):
+        masks = self._masks(rows)
+        if masks.any():
+            out[self._taint._core.batch(what, masks, lengths, _threads(threads)) > 0] = math.nan
 
     def _batch_rows(self, trajs, lengths):
         if lengths is None:
@@ -216,6 +247,41 @@ class OnlineMonitor:
         return self._core.work
 
 
+class _PropagatingOnlineMonitor(OnlineMonitor):
+    """nan="propagate": the value monitor and the taint monitor side by side."""
+
+    def __init__(self, monitor: Monitor):
+        super().__init__(monitor)
+        self._taint = _core.Online(monitor._taint._core)
+        self._taint_push = self._taint.push
+        self._mask_row = monitor._mask_row
+        self._mask = np.zeros(len(monitor._taint.signals))
+
+    def push(self, sample) -> float:
+        if type(sample) is not np.ndarray or sample.dtype != np.float64:  # noqa: E721
+            if isinstance(sample, Mapping):
+                sample = _mapping_sample(sample, self.signals)
+            else:
+                sample = _numeric(np.asarray(sample), "sample")
+        value = self._push(sample)  # checks the shape; check_nan is off: no NaN error
+        self._mask[:] = self._mask_row(sample.tolist())
+        return math.nan if self._taint_push(self._mask) > 0 else value
+
+    def reset(self) -> None:
+        self._core.reset()
+        self._taint.reset()
+
+    @property
+    def memory(self) -> int:
+        """Number of doubles of state the monitor holds (value and taint monitors)."""
+        return self._core.memory + self._taint.memory
+
+    @property
+    def work(self) -> int:
+        """Node positions computed since the last reset (value and taint monitors)."""
+        return self._core.work + self._taint.work
+
+
 # ---------------------------------------------------------------------- input normalization
 def _threads(threads: Optional[int]) -> int:
     if threads is None:
@@ -297,12 +363,16 @@ def _rows_from_mapping(traj: Mapping, signals: Sequence[str]) -> np.ndarray:
     return np.ascontiguousarray(rows, dtype=np.float64)
 
 
-def compile(formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf) -> Monitor:  # noqa: A001
+def compile(formula, signals=None, boundary="clip", until="nonstrict", rho_max=math.inf,  # noqa: A001
+            nan="error") -> Monitor:
     """Compile a formula (text or Formula) into a Monitor.
 
     signals: column order of array trajectories (default: order of first appearance).
     boundary: "clip" (windows cut at the trace ends) or "pad" (trace extended with its
     end samples).  until: "nonstrict" (the paper's [t, t']) or "strict" (RTAMT's
     [t, t')).  rho_max: robustness of `true` and of empty windows (default inf).
+    nan: "error" (a NaN in a used signal or made by a predicate's arithmetic raises
+    ValueError) or "propagate" (every output that depends on one is NaN, the others are
+    unchanged; docs/semantics.md).
     """
-    return Monitor(formula, signals=signals, boundary=boundary, until=until, rho_max=rho_max)
+    return Monitor(formula, signals=signals, boundary=boundary, until=until, rho_max=rho_max, nan=nan)
