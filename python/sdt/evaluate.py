@@ -43,7 +43,7 @@ class EvalConfig:
     target_suffix: Optional[float] = None  # default: the task's (paper Appendix A)
     schedule: str = "fixed"  # target suffix over time: fixed, linear, mean or max (Section 5.4)
     target_cost: float = 0.0  # cost-to-go target of cost-conditioned baselines
-    deterministic: bool = False  # take the mean action instead of sampling (Algorithm 1 samples)
+    sample: bool = False  # sample actions as Algorithm 1 writes; default: the mean, as OSRL's evaluation
 
 
 # ---------------------------------------------------------------------------- policies
@@ -284,7 +284,7 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
                 h.cond[k][rows, t] = norm.returns(ret[rows])
             elif k == "avg_reward":  # RvS: the target's mean reward over the remaining steps
                 h.cond[k][rows, t] = norm.returns((target_return - ret[rows]) / (T - t))
-        actions = policy.act(h, rows, t, gen, cfg.deterministic)
+        actions = policy.act(h, rows, t, gen, deterministic=not cfg.sample)
         results = pool.step({int(i): a for i, a in zip(rows, actions)})
         for j, i in enumerate(rows):
             o, r, term, trunc, info = results[int(i)]
