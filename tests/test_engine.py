@@ -73,3 +73,21 @@ def test_reset_starts_over():
     mon.reset()
     assert mon.steps == 0 and mon.work == 0
     assert [mon.push(r) for r in rows] == first
+
+
+@pytest.mark.parametrize("boundary", ["clip", "pad"])
+@pytest.mark.parametrize("formula", [
+    "G(x<1 & (!(v<2) -> F[1,5] v<2))",
+    "F[0,1000](x > 0) & G[2,inf](v > -1)",
+    "(x>0) U[0,20] (v>0) | !(v > 0 U x > 1)",
+    "F(x > 1) <-> (G[3,9](F[0,4](v > 0) -> x < 2) | F[7,inf](x < -2))",
+    "G(x > 0 -> F[0,100] (v > 0 & F[2,6] x < 0))",
+])
+def test_whole_trace_prefix_equals_the_streaming_monitor_over_many_chunks(formula, boundary):
+    # The whole-trajectory prefix is computed in cache-sized chunks of passes (docs/engine.md);
+    # the streaming monitor is the reference here (itself checked against tests/reference.py).
+    m = stlrob.compile(formula, signals=("x", "v"), boundary=boundary)
+    rows = np.round(RNG.normal(size=(10_000, 2)), 1)  # ties are frequent
+    mon = m.online()
+    streamed = np.array([mon.push(r) for r in rows])
+    np.testing.assert_array_equal(m.prefix(rows), streamed)

@@ -6,6 +6,7 @@
 #include <thread>
 
 #include "stlrob/online.hpp"
+#include "stlrob/prefix.hpp"
 
 namespace stlrob {
 namespace {
@@ -70,8 +71,12 @@ Evaluator::Evaluator(std::shared_ptr<const Program> program) : prog_(std::move(p
       if (c >= 0 && !fusable) other_use[c] = 1;
   }
   for (int32_t k = 0; k + 1 < n; ++k) lazy_[k] = prog_->nodes[k].op == Op::Signal && !other_use[k];
-  buffers_.resize(n_slots_);
-  capacity_.assign(n_slots_, 0);
+  no_lazy_.assign(n, 0);
+  own_slot_.resize(n);
+  for (int32_t k = 0; k < n; ++k) own_slot_[k] = k;
+  fast_prefix_ = prog_->has_future && fast_prefix_applies(*prog_);
+  buffers_.resize(std::max<size_t>(n_slots_, prog_->nodes.size()));
+  capacity_.assign(buffers_.size(), 0);
   if (prog_->has_past) mirror_ = std::make_shared<const Program>(prog_->mirrored());
 }
 
@@ -121,9 +126,12 @@ int64_t fused_column(const double* col, int64_t stride, int64_t n, double* out, 
   return bad ? first_nan(out, n) : -1;
 }
 
-const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
+const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool keep_all) {
   const Program& prog = *prog_;
-  const std::vector<int32_t>& slot = slot_;
+  // keep_all: every node in its own buffer, columns and constants materialized (for
+  // fast_prefix, which reads every node's signal).
+  const std::vector<int32_t>& slot = keep_all ? own_slot_ : slot_;
+  const std::vector<uint8_t>& lazy = keep_all ? no_lazy_ : lazy_;
   const int64_t T = trace.rows, P = prog.pad_front, M = T + P + prog.pad_back;
   const Options& opt = prog.options;
   const int32_t n = static_cast<int32_t>(prog.nodes.size());
@@ -138,14 +146,14 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
   };
   for (int32_t k = 0; k < n; ++k) {
     const Node& nd = prog.nodes[k];
-    if (lazy_[k]) continue;  // a column read directly by its consumers
+    if (lazy[k]) continue;  // a column read directly by its consumers
     double* out = (k == n - 1 && root_out != nullptr) ? root_out : buffer(slot[k], M);
     Arr o(out, M);
     if (is_pointwise(nd.op) && is_binary(nd.op) && (is_const(nd.lhs) || is_const(nd.rhs))) {
       const bool left = is_const(nd.lhs);
       const double c = prog.nodes[left ? nd.lhs : nd.rhs].value;
       const int32_t xi = left ? nd.rhs : nd.lhs;
-      if (lazy_[xi]) {  // a predicate on a column: one pass over the trace
+      if (lazy[xi]) {  // a predicate on a column: one pass over the trace
         const double* col = trace.data + prog.nodes[xi].column;
         const int64_t st = trace.cols;
         double* dst = out + P;
@@ -197,7 +205,9 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out) {
           std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
           break;
         }
-        case Op::Const: break;  // filled in when a consumer needs the buffer
+        case Op::Const:  // filled in when a consumer needs the buffer (or now, for keep_all)
+          if (keep_all) o.setConstant(nd.value);
+          break;
         case Op::Add: o = CArr(x, M) + CArr(y, M); break;
         case Op::Sub: o = CArr(x, M) - CArr(y, M); break;
         case Op::Mul: o = CArr(x, M) * CArr(y, M); break;
@@ -279,6 +289,20 @@ void Evaluator::prefix(const Trace& trace, double* out) {
     const double* root = evaluate(first);
     std::fill_n(out, trace.rows, root[prog_->pad_front]);
     return;
+  }
+  if (fast_prefix_) {  // the common shape: vectorized passes over chunks of the trace
+    std::vector<const double*> signals(prog_->nodes.size());
+    auto slice = [&](int64_t lo, int64_t hi) {
+      Trace part{trace.data + lo * trace.cols, hi - lo, trace.cols};
+      try {
+        evaluate(part, nullptr, /*keep_all=*/true);
+      } catch (const NanError& err) {
+        throw NanError(err.node, err.index + lo);
+      }
+      for (size_t k = 0; k < signals.size(); ++k) signals[k] = buffers_[own_slot_[k]].get();
+      return signals;
+    };
+    if (fast_prefix(*prog_, slice, trace.rows, out)) return;
   }
   OnlineMonitor mon(prog_, Anchor::Start);
   for (int64_t r = 0; r < trace.rows; ++r) out[r] = mon.push(trace.data + r * trace.cols, r);

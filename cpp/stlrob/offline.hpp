@@ -49,7 +49,7 @@ class Evaluator {
   // Evaluate every node of `prog` over the (padded) trace; returns the root's buffer.
   // Evaluate every node over the (padded) trace; returns the root's values.  With
   // root_out (only when there is no padding) the root is written there.
-  const double* evaluate(const Trace& trace, double* root_out = nullptr);
+  const double* evaluate(const Trace& trace, double* root_out = nullptr, bool keep_all = false);
   double* buffer(int32_t slot, int64_t size);  // uninitialized, reused between calls
   double* scratch(int32_t which, int64_t size);
   std::shared_ptr<const Program> prog_;
@@ -59,7 +59,9 @@ class Evaluator {
   std::unique_ptr<double[]> scratch_[2];
   int64_t scratch_cap_[2] = {0, 0};
   std::vector<int32_t> slot_, last_use_;
-  std::vector<uint8_t> lazy_;
+  std::vector<uint8_t> lazy_, no_lazy_;
+  std::vector<int32_t> own_slot_;
+  bool fast_prefix_ = false;
   int32_t n_slots_ = 0;
   MonoWedge wedge_;
 };

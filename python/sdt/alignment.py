@@ -11,15 +11,17 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .evaluate import EvalConfig, EnvPool, load_policy, rollout, summarize
+from .evaluate import EnvPool, EvalConfig, default_targets, load_policy, rollout, summarize
 from .tasks import get_task
 
 
-def default_grid(task, reward_range):
-    s = task.target_suffix
-    suffixes = [round(x, 4) for x in np.linspace(-2 * s, 4 * s, 7)]
-    lo, hi = reward_range
-    returns = [round(lo + f * (hi - lo), 1) for f in (0.5, 0.8, 1.0)]
+def default_grid(task, meta):
+    """Target suffixes around the default target (negative to a few times it) and three
+    target returns up to the default target return."""
+    R, S = default_targets(task, meta)
+    S = abs(S) if S else task.target_suffix
+    suffixes = [round(S * f, 4) for f in (-2, -1, 0, 0.5, 1, 2, 3)]
+    returns = [round(R * f, 1) for f in (0.7, 0.85, 1.0)]
     return suffixes, returns
 
 
@@ -27,7 +29,7 @@ def alignment_sweep(run, suffixes: Optional[Sequence[float]] = None, returns: Op
                     episodes: int = 10, seeds: Sequence[int] = (0,), workers: int = 2, out=None) -> dict:
     policy = load_policy(run)
     task = get_task(policy.meta["task"])
-    d_suffixes, d_returns = default_grid(task, policy.meta["reward_range"])
+    d_suffixes, d_returns = default_grid(task, policy.meta)
     suffixes = list(suffixes or d_suffixes)
     returns = list(returns or d_returns)
     run = Path(run)

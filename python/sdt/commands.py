@@ -78,8 +78,10 @@ def add_eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="env worker processes (default 2)")
     p.add_argument("--schedule", default="fixed", choices=("fixed", "linear", "mean", "max"),
                    help="target suffix schedule (default fixed)")
-    p.add_argument("--target-return", type=float, default=None, help="default: the task's (paper Appendix A)")
-    p.add_argument("--target-suffix", type=float, default=None, help="default: the task's (paper Appendix A)")
+    p.add_argument("--targets", default="data", choices=("data", "paper"),
+                   help="default targets: the training data's best safe episodes (data) or paper Appendix A")
+    p.add_argument("--target-return", type=float, default=None, help="overrides --targets")
+    p.add_argument("--target-suffix", type=float, default=None, help="overrides --targets")
     p.add_argument("--target-cost", type=float, default=0.0, help="for cost-conditioned baselines (default 0)")
     p.add_argument("--sample", action="store_true",
                    help="sample actions from the policy (Algorithm 1 as written) instead of taking its mean")
@@ -90,7 +92,8 @@ def eval_config(args):
     from .evaluate import EvalConfig
 
     return EvalConfig(episodes=args.episodes, seeds=tuple(_parse_list(args.seeds, int)), workers=args.workers,
-                      target_return=args.target_return, target_suffix=args.target_suffix, schedule=args.schedule,
+                      target_return=args.target_return, target_suffix=args.target_suffix, targets=args.targets,
+                      schedule=args.schedule,
                       target_cost=args.target_cost, sample=args.sample)
 
 

@@ -39,8 +39,9 @@ class EvalConfig:
     episodes: int = 20  # episodes per seed (the paper: 20)
     seeds: Sequence[int] = (0, 1, 2)  # rollout seeds: environment and action sampling (the paper: 3)
     workers: int = 2  # env worker processes
-    target_return: Optional[float] = None  # default: the task's (paper Appendix A)
-    target_suffix: Optional[float] = None  # default: the task's (paper Appendix A)
+    target_return: Optional[float] = None  # default: from `targets`
+    target_suffix: Optional[float] = None  # default: from `targets`
+    targets: str = "data"  # defaults: "data" (the training data's best safe episodes) or "paper" (Appendix A)
     schedule: str = "fixed"  # target suffix over time: fixed, linear, mean or max (Section 5.4)
     target_cost: float = 0.0  # cost-to-go target of cost-conditioned baselines
     sample: bool = False  # sample actions as Algorithm 1 writes; default: the mean, as OSRL's evaluation
@@ -225,6 +226,18 @@ class EnvPool:
 # ---------------------------------------------------------------------------- rollouts
 
 
+def default_targets(task, meta: dict, source: str = "data"):
+    """(target return, target suffix): the paper's per task (Appendix A), or the training
+    data's (sdt.train.data_targets), falling back to the paper's without safe episodes."""
+    if source not in ("data", "paper"):
+        msg = f"targets must be 'data' or 'paper', got {source!r}"
+        raise ValueError(msg)
+    data = meta.get("targets") or {}
+    if source == "data" and data.get("return") is not None:
+        return data["return"], data["suffix"]
+    return task.target_reward, task.target_suffix
+
+
 def suffix_schedule(kind: str, target: float, T: int, stats: Optional[dict] = None) -> np.ndarray:
     """Target suffix per step (raw robustness units), paper Section 5.4 / Figure 6."""
     if kind == "fixed":
@@ -249,8 +262,9 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
     T = task.episode_length
     n = len(episodes)
     slots = list(range(n))
-    target_return = task.target_reward if cfg.target_return is None else cfg.target_return
-    target_suffix = task.target_suffix if cfg.target_suffix is None else cfg.target_suffix
+    target_return, target_suffix = default_targets(task, meta, cfg.targets)
+    target_return = target_return if cfg.target_return is None else cfg.target_return
+    target_suffix = target_suffix if cfg.target_suffix is None else cfg.target_suffix
     schedule = suffix_schedule(cfg.schedule, target_suffix, T, meta.get("safe_suffix"))
     h = Histories(n, T, len(norm.state_mean), policy.act_dim, policy.algo.tokens)
     env_seed = EVAL_SEED_OFFSET + seed

@@ -107,12 +107,12 @@ class TrainConfig:
 
 # Budgets: `cpu` trains in minutes on 2 cores; `paper` is OSRL's CDT (for a GPU).
 SCALES = {
-    "cpu": {"transformer": dict(steps=12000, batch_size=64, lr=3e-4, warmup=500),
+    "cpu": {"transformer": dict(steps=8000, batch_size=64, lr=3e-4, warmup=500),
             "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0),
-            "agent": dict(steps=20000, batch_size=256, lr=1e-3, warmup=0)},
+            "agent": dict(steps=5000, batch_size=256, lr=1e-3, warmup=0)},  # 1-5 min (docs/baselines-offline-rl.md)
     "paper": {"transformer": dict(steps=200000, batch_size=2048, lr=1e-4, warmup=500),
               "mlp": dict(steps=100000, batch_size=512, lr=1e-3, warmup=0),
-              "agent": dict(steps=300000, batch_size=512, lr=1e-3, warmup=0)},
+              "agent": dict(steps=200000, batch_size=512, lr=1e-3, warmup=0)},  # the paper's 200k (Appendix B)
     # A few steps of a tiny model: for tests of the pipeline, not for results.
     "smoke": {"transformer": dict(steps=4, batch_size=4, lr=1e-3, warmup=1),
               "mlp": dict(steps=4, batch_size=8, lr=1e-3, warmup=0),
@@ -259,6 +259,7 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
         "parameters": count_parameters(model),
         "dims": {"state": int(ds.observations.shape[1]), "action": int(ds.actions.shape[1])},
         "safe_suffix": safe_suffix_stats(rl, ds),
+        "targets": data_targets(rl),
     }
     (run / "config.json").write_text(json.dumps(meta, indent=2, default=float))
 
@@ -306,6 +307,19 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
     if bar is not None:
         bar.close()
     return run
+
+
+def data_targets(rl, top: float = 0.2) -> dict:
+    """Evaluation targets from the data: the median return and median suffix (episode
+    robustness) of the best `top` share, by return, of the satisfying episodes.  The
+    paper's per-task targets were chosen for DSRL's datasets; these ask for what the
+    best safe behaviour in this dataset achieves."""
+    R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
+    if R.size == 0:
+        return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
+    best = R >= np.quantile(R, 1 - top)
+    return {"return": float(np.median(R[best])), "suffix": float(np.median(S[best])),
+            "rule": f"median return and suffix of the top {int(100 * top)}% (by return) of the satisfying episodes"}
 
 
 def safe_suffix_stats(rl, ds) -> dict:
