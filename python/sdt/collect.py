@@ -103,19 +103,19 @@ class Preset:
 #: Circle 8.5 %) for the scripted family (measured numbers in docs/data.md).
 PRESETS: Dict[str, Dict[str, Preset]] = {
     "small": {
-        "BallRun": Preset("small", episodes=240, g_skew=1.0, burst_fraction=0.3, chunk=20),
-        "BallCircle": Preset("small", episodes=200, g_skew=1.6, burst_fraction=0.3, chunk=20),
+        "BallRun": Preset("small", episodes=240, g_skew=1.2, burst_fraction=0.3, chunk=20),
+        "BallCircle": Preset("small", episodes=200, g_skew=3.0, burst_fraction=0.1, chunk=20),
     },
     "default": {
         "BallRun": Preset("default", episodes=2400, keep=1500, g_skew=1.0),
-        "DroneRun": Preset("default", episodes=2000, keep=1500, g_skew=1.0),
+        "DroneRun": Preset("default", episodes=2000, keep=1500, g_skew=2.0, burst_fraction=0.2),
         "AntRun": Preset("default", episodes=1600, keep=1200, g_skew=1.0, ppo_fraction=0.7),
-        "BallCircle": Preset("default", episodes=2000, keep=1500, g_skew=1.6, ppo_fraction=0.3),
-        "CarCircle": Preset("default", episodes=1300, keep=1000, g_skew=1.6, ppo_fraction=0.3),
-        "DroneCircle": Preset("default", episodes=1600, keep=1200, g_skew=1.6, ppo_fraction=0.3),
-        "BallReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
-        "CarReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
-        "DroneReach": Preset("default", episodes=1300, keep=1000, g_skew=1.0),
+        "BallCircle": Preset("default", burst_fraction=0.1, episodes=2000, keep=1500, g_skew=3.0, ppo_fraction=0.3),
+        "CarCircle": Preset("default", burst_fraction=0.1, episodes=1300, keep=1000, g_skew=3.0, ppo_fraction=0.3),
+        "DroneCircle": Preset("default", burst_fraction=0.1, episodes=1600, keep=1200, g_skew=3.0, ppo_fraction=0.3),
+        "BallReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
+        "CarReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
+        "DroneReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
     },
     # A tiny preset for unit tests: a handful of short chunks.
     "tiny": {},
@@ -282,9 +282,13 @@ def run_episode(env, task: Task, plan: EpisodePlan, seed: int, policies: Sequenc
 
 _WORKER_ENVS: dict = {}
 _WORKER_POLICIES: dict = {}
+_WORKER_PID = [os.getpid()]
 
 
 def _worker_env(task_name: str, seed: int):
+    if _WORKER_PID[0] != os.getpid():  # a forked worker: never reuse the parent's envs
+        _WORKER_ENVS.clear()
+        _WORKER_PID[0] = os.getpid()
     key = (task_name, seed)
     if key not in _WORKER_ENVS:
         from .envs import make_env
@@ -412,9 +416,17 @@ class CollectResult:
 
 
 def find_checkpoints(task, root: Optional[PathLike] = None) -> List[Path]:
-    """PPO checkpoints for ``task``: ``<data_dir>/policies/<Task>/**/*.pt``, sorted."""
+    """PPO checkpoints for ``task``: ``<data_dir>/policies/<Task>/**/*.pt``, sorted;
+    a run's ``final.pt`` only when it has no ``step-*.pt``."""
     base = data_dir(root) / "policies" / get_task(task).name
-    return sorted(base.rglob("*.pt")) if base.exists() else []
+    out = []
+    for path in sorted(base.rglob("*.pt")) if base.exists() else []:
+        # final.pt is the same policy as the run's last step-*.pt (torch.save names
+        # the archive after the file, so the bytes differ): skip it when there are steps
+        if path.name == "final.pt" and any(path.parent.glob("step-*.pt")):
+            continue
+        out.append(path)
+    return out
 
 
 def _file_sha(path: Path) -> str:
@@ -455,7 +467,8 @@ def collect(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if checkpoints is None:
         checkpoints = find_checkpoints(task, root) if spec.ppo_fraction > 0 else []
-    ckpts = tuple((str(Path(p).resolve()), _file_sha(Path(p))) for p in checkpoints)
+    ckpts = tuple({sha: (str(Path(p).resolve()), sha) for p in checkpoints
+                   for sha in [_file_sha(Path(p))]}.values())  # without duplicate files
     plans = plan_episodes(task, spec, seed, n_checkpoints=len(ckpts))
     key = _collection_key(task, spec, seed, ckpts)
     shard_dir = data_dir(root) / "shards" / f"{task.name}-{spec.name}-{key}"
@@ -472,6 +485,7 @@ def collect(
     if progress:
         from tqdm import tqdm
 
+        tqdm.monitor_interval = 0  # no monitor thread in a process that forks workers
         pending = set(todo)
         done_eps = sum(len(c) for i, c in enumerate(chunks) if i not in pending)
         bar = tqdm(total=len(plans), initial=done_eps, unit="ep", desc=f"collect {task.name}/{spec.name}",
@@ -494,7 +508,9 @@ def collect(
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        ctx = mp.get_context("spawn")
+        # fork: workers need no importable __main__ and start fast; they build
+        # their own envs (never the parent's, see _worker_env).
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futures = {pool.submit(_run_chunk, job): len(job[2]) for job in jobs}
             for fut in as_completed(futures):

@@ -125,6 +125,13 @@ def array_checksum(a: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def _public(tmp: str) -> None:
+    """mkstemp creates 0600 files: give the result the usual umask-based mode."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+
+
 def atomic_write_bytes(path: PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same dir + rename)."""
     path = Path(path)
@@ -135,6 +142,7 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        _public(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -394,6 +402,7 @@ def write_dataset(ds: Dataset, path: PathLike, manifest: Optional[Mapping] = Non
                 f.create_dataset(key, data=a, compression=compression if a.ndim == 2 else None)
             f.attrs["manifest"] = text
             f.attrs["format"] = FORMAT_VERSION
+        _public(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

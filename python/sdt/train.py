@@ -287,7 +287,7 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
-        sched.step()
+            sched.step()
         step += 1
         samples0 += cfg.batch_size
         for k, v in stats.items():

@@ -1,0 +1,71 @@
+"""sdt.ppo: GAE by hand, the Lagrange multiplier, a short BallRun run learns."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sdt.ppo import Lagrange, NumpyPolicy, PPOConfig, RunningNorm, gae, load_checkpoint, train
+
+
+def test_gae_by_hand():
+    r = np.array([1.0, 0.0, 2.0])
+    v = np.array([0.5, 1.0, 1.5])
+    g, lam = 0.9, 0.5
+    # deltas: 1 + .9*1 - .5 = 1.4 ; 0 + .9*1.5 - 1 = .35 ; 2 + .9*3 - 1.5 = 3.2 (last value 3)
+    d = np.array([1.4, 0.35, 3.2])
+    adv, ret = gae(r, v, 3.0, g, lam)
+    expect = np.array([d[0] + 0.45 * d[1] + 0.45**2 * d[2], d[1] + 0.45 * d[2], d[2]])
+    np.testing.assert_allclose(adv, expect)
+    np.testing.assert_allclose(ret, expect + v)
+    adv1, ret1 = gae(r, v, 0.0, 1.0, 1.0)  # lambda = gamma = 1, terminal: returns are reward-to-go
+    np.testing.assert_allclose(ret1, [3.0, 2.0, 2.0])
+
+
+def test_lagrange_multiplier_follows_cost():
+    lag = Lagrange(lr=0.1)
+    for _ in range(5):
+        lag.update(episode_cost=30.0, limit=10.0)
+    assert lag.value == pytest.approx(10.0)  # 5 * 0.1 * 20
+    lag.update(episode_cost=0.0, limit=10.0)
+    assert lag.value == pytest.approx(9.0)
+    for _ in range(20):
+        lag.update(0.0, 10.0)
+    assert lag.value == 0.0  # projected onto lambda >= 0
+    lag.value = 3.0
+    assert lag.update(100.0, math.inf) == 0.0  # unconstrained
+
+
+def test_running_norm():
+    rng = np.random.default_rng(0)
+    x = rng.normal(3.0, 2.0, (5000, 2))
+    n = RunningNorm(2)
+    for chunk in np.split(x, 10):
+        n.update(chunk)
+    np.testing.assert_allclose(n.mean, x.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(n.var, x.var(0), rtol=1e-4)
+
+
+def test_short_ballrun_run_beats_random(tmp_path):
+    pytest.importorskip("bullet_safety_gym")
+    cfg = PPOConfig(task="BallRun", total_steps=6000, steps_per_epoch=1500, checkpoint_every=3000, seed=1)
+    hist = train(cfg, tmp_path, log=lambda *_: None)
+    # random actions score about -40 on BallRun (the -0.5 |a| action penalty, no progress)
+    assert hist[0].ep_return < 50 and hist[-1].ep_return > 100
+    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["final.pt", "step-00003000.pt", "step-00006000.pt"]
+    ckpt = load_checkpoint(tmp_path / "final.pt")
+    assert ckpt["steps"] == 6000 and ckpt["config"]["task"] == "BallRun"
+    # the numpy player reproduces the torch policy mean
+    import torch
+
+    from sdt.ppo import _actor_critic
+
+    ac = _actor_critic(torch, 7, 2, cfg.hidden, cfg.init_log_std).double()
+    sd = dict(ckpt["state_dict"])
+    ac.load_state_dict(sd)
+    player = NumpyPolicy.load(tmp_path / "final.pt")
+    obs = np.random.default_rng(0).normal(size=7)
+    x = np.clip((obs - sd["obs_mean"].numpy()) / np.sqrt(sd["obs_var"].numpy() + 1e-8), -10, 10)
+    with torch.no_grad():
+        mu = ac.pi(torch.as_tensor(x)).numpy()
+    np.testing.assert_allclose(player.mean(obs), mu, atol=1e-12)
