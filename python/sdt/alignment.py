@@ -11,6 +11,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .data import atomic_write_bytes
 from .evaluate import EnvPool, EvalConfig, default_targets, load_policy, rollout, summarize
 from .tasks import get_task
 
@@ -47,7 +48,7 @@ def alignment_sweep(run, suffixes: Optional[Sequence[float]] = None, returns: Op
                         recs += rollout(policy, cfg, seed, pool, list(range(start, min(episodes, start + n_parallel))))
                 cells.append({"target_return": R, "target_suffix": S, "summary": summarize(recs)})
     result = {"task": task.name, "algo": policy.algo.name, "cells": cells}
-    (out / "alignment.json").write_text(json.dumps(result, indent=2))
+    atomic_write_bytes(out / "alignment.json", json.dumps(result, indent=2).encode())
     result["png"] = str(plot(result, out / "alignment.png"))
     result["json"] = str(out / "alignment.json")
     return result

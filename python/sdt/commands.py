@@ -5,21 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import tempfile
-import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+from .data import atomic_write_bytes
 from .train import ALGOS, TrainConfig
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def _parse_list(text: Optional[str], kind=float):
@@ -103,7 +93,7 @@ def cmd_eval(args) -> int:
     res = evaluate(args.run, eval_config(args))
     run = Path(args.run)
     out = Path(args.json) if args.json else (run if run.is_dir() else run.parent) / f"eval-{args.schedule}.json"
-    atomic_write_text(out, json.dumps(res, indent=2))
+    atomic_write_bytes(out, json.dumps(res, indent=2).encode())
     print(format_table([{"name": f"{res['algo']} ({res['task']})", "summary": res["summary"]}]))
     print(f"monitor share of a rollout step: {100 * res['summary']['monitor_share']:.2f}%   results: {out}")
     return 0
@@ -150,10 +140,7 @@ def cmd_experiment(args) -> int:
           f"{len(pending)} to run -> {plan.out}", flush=True)
     if not args.report_only:
         ex.run_plan(plan, workers=args.workers, threads=args.threads)
-    path = ex.report(plan)
-    if args.name == "predicate-scaling":
-        path.write_text(path.read_text() + "\n\n## Table 3\n\n" + ex.predicate_scaling_table(plan) + "\n")
-    print(f"wrote {path}")
+    print(f"wrote {ex.report(plan)}")
     return 0
 
 

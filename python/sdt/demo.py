@@ -28,7 +28,7 @@ def _done(run: Path, steps: int) -> bool:
 def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int = 20,
              seeds: Optional[Sequence[int]] = None, steps: Optional[int] = None, workers: int = 2,
              fresh: bool = False) -> int:
-    from .data import dataset_path, load_dataset
+    from .data import atomic_write_bytes, dataset_path, load_dataset
     from .evaluate import EvalConfig, evaluate, format_table
     from .relabel import relabel
     from .tasks import get_task
@@ -74,7 +74,7 @@ def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int
         t0 = time.perf_counter()
         print(f"[4/4] evaluating {algo}: {len(seeds)} seeds x {episodes} episodes ...", flush=True)
         res = evaluate(out / algo, EvalConfig(episodes=episodes, seeds=seeds, workers=workers))
-        (out / algo / "eval-fixed.json").write_text(json.dumps(res, indent=2))
+        atomic_write_bytes(out / algo / "eval-fixed.json", json.dumps(res, indent=2).encode())
         results.append({"name": "SDT" if algo == "sdt" else "BC-safe", "summary": res["summary"]})
         timings[f"eval {algo}"] = time.perf_counter() - t0
 
@@ -87,5 +87,6 @@ def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int
     total = time.perf_counter() - t_start
     print(f"\n{verdict}.  Wall time {total / 60:.1f} min (" +
           ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()) + f").  Runs in {out}")
-    (out / "demo.json").write_text(json.dumps({"results": results, "timings": timings, "wall_s": total}, indent=2))
+    atomic_write_bytes(out / "demo.json", json.dumps({"results": results, "timings": timings, "wall_s": total},
+                                                     indent=2).encode())
     return 0

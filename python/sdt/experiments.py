@@ -21,6 +21,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .data import atomic_write_bytes
 from .paper import PAPER_TABLE3, PAPER_TABLE4, TASK_FAMILIES
 
 RUN_TASKS = ("AntRun", "BallRun", "DroneRun")
@@ -159,10 +160,7 @@ def _run_group(plan_dict: dict, cells: List[dict], threads: int) -> List[str]:
         res.update({"cell": asdict(cell), "run_dir": cfg.run_dir, "train_s": train_s,
                     "eval_s": time.perf_counter() - t1, "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
         path = plan.result_path(cell)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(res, indent=1, default=float))
-        os.replace(tmp, path)
+        atomic_write_bytes(path, json.dumps(res, indent=1, default=float).encode())
         done.append(str(path))
     return done
 
@@ -311,13 +309,13 @@ def report(plan: Plan) -> Path:
         rows = {m: stats[(task, m)] for m in order if (task, m) in stats}
         if rows:
             lines += [table_markdown(rows, task, lambda m, t=task: _paper_text(t, m)), ""]
+    if plan.name == "predicate-scaling":
+        lines += ["## Table 3 (Run tasks)", "", predicate_scaling_table(plan), ""]
     png = _bar_plot(stats, order, plan.out / "summary.png", plan.name)
     if png:
         lines += [f"![{plan.name}](summary.png)", ""]
     path = plan.out / "report.md"
-    tmp = path.with_name(".report.md.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, "\n".join(lines).encode())
     return path
 
 
@@ -391,8 +389,7 @@ def run_alignment(scale: str = "cpu", root: Path = Path("results"), runs: Path =
             lines += [f"## {task} {method}", "", f"correlation of target and achieved suffix: {corr:.2f}", "",
                       f"![{task} {method}]({task}/{method}/alignment.png)", ""]
     path = out / "report.md"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    atomic_write_bytes(path, "\n".join(lines).encode())
     return path
 
 
@@ -425,5 +422,5 @@ def run_data(scale: str = "cpu", root: Path = Path("results"), tasks: Optional[S
         figures.append(f"![{task}]({task}/{Path(res['png']).name})")
     lines += [""] + figures
     path = out / "report.md"
-    path.write_text("\n".join(lines))
+    atomic_write_bytes(path, "\n".join(lines).encode())
     return path
