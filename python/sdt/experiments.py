@@ -32,10 +32,13 @@ COST_FREE = ("sdt", "rvs-rrho", "bc-safe")  # methods that do not need a cost (R
 TABLE2_METHODS = ("sdt", "rvs-rrho", "cdt", "rvs-rc", "bc-safe", "bcq-lag", "bear-lag", "cpq", "coptidice")
 
 # Per-scale budgets of the experiments (training budgets come from sdt.train.SCALES).
+# `steps` (per model kind) overrides sdt.train.SCALES so that the whole cpu grid runs on
+# 2 cores in a bounded time (docs/results.md states it).
 SCALES = {
-    "cpu": dict(seeds=(0, 1, 2), episodes=10, data_preset="default"),
-    "paper": dict(seeds=(0, 1, 2), episodes=20, data_preset="default"),
-    "smoke": dict(seeds=(0,), episodes=1, data_preset="smoke"),  # tests of the runner
+    "cpu": dict(seeds=(0, 1, 2), episodes=10, data_preset="default",
+                steps={"transformer": 6000, "mlp": 4000, "agent": 6000}),
+    "paper": dict(seeds=(0, 1, 2), episodes=20, data_preset="default", steps={}),
+    "smoke": dict(seeds=(0,), episodes=1, data_preset="smoke", steps={}),  # tests of the runner
 }
 
 
@@ -169,7 +172,10 @@ def ensure_trained(cell: Cell, scale: str, runs: Path):
     """Train the cell's run unless it is complete (resuming a partial one); its config."""
     from .train import TrainConfig, load_checkpoint, train
 
-    cfg = TrainConfig(task=cell.task, algo=cell.algo, seed=cell.seed, scale=scale,
+    from .train import ALGOS
+
+    steps = SCALES[scale]["steps"].get(ALGOS[cell.algo].kind)
+    cfg = TrainConfig(task=cell.task, algo=cell.algo, seed=cell.seed, scale=scale, steps=steps,
                       data_preset=SCALES[scale]["data_preset"], run_dir=str(Path(runs) / cell.run_name()),
                       **dict(cell.train)).resolved()
     ckpt = Path(cfg.run_dir) / "checkpoint.pt"
