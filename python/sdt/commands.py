@@ -73,8 +73,8 @@ def add_eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target-return", type=float, default=None, help="overrides --targets")
     p.add_argument("--target-suffix", type=float, default=None, help="overrides --targets")
     p.add_argument("--target-cost", type=float, default=0.0, help="for cost-conditioned baselines (default 0)")
-    p.add_argument("--sample", action="store_true",
-                   help="sample actions from the policy (Algorithm 1 as written) instead of taking its mean")
+    p.add_argument("--mean", action="store_true",
+                   help="take the policy's mean action (OSRL's evaluation) instead of sampling it (Algorithm 1)")
     p.add_argument("--json", default=None, help="write results here (default RUN/eval-SCHEDULE.json)")
 
 
@@ -84,7 +84,7 @@ def eval_config(args):
     return EvalConfig(episodes=args.episodes, seeds=tuple(_parse_list(args.seeds, int)), workers=args.workers,
                       target_return=args.target_return, target_suffix=args.target_suffix, targets=args.targets,
                       schedule=args.schedule,
-                      target_cost=args.target_cost, sample=args.sample)
+                      target_cost=args.target_cost, sample=not args.mean)
 
 
 def cmd_eval(args) -> int:

@@ -25,6 +25,19 @@ def _done(run: Path, steps: int) -> bool:
     return int(load_checkpoint(ck)["step"]) >= steps
 
 
+def verdict(sdt: dict, bc: dict) -> str:
+    """The paper's reading (Section 5): a method is safe when its satisfaction rate beats
+    BC-safe's; among equally safe methods the higher reward wins."""
+    if sdt["rate"] > bc["rate"]:
+        return (f"SDT is safer than BC-safe: satisfaction rate {sdt['rate']:.2f} vs {bc['rate']:.2f} "
+                f"(reward {sdt['reward']:.2f} vs {bc['reward']:.2f}).")
+    if sdt["rate"] == bc["rate"] and sdt["reward"] > bc["reward"]:
+        return (f"SDT is as safe as BC-safe (rate {sdt['rate']:.2f}) with a higher reward: "
+                f"{sdt['reward']:.2f} vs {bc['reward']:.2f}.")
+    return (f"SDT does not beat BC-safe here: rate {sdt['rate']:.2f} vs {bc['rate']:.2f}, "
+            f"reward {sdt['reward']:.2f} vs {bc['reward']:.2f}.")
+
+
 def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int = 20,
              seeds: Optional[Sequence[int]] = None, steps: Optional[int] = None, workers: int = 2,
              fresh: bool = False) -> int:
@@ -82,10 +95,9 @@ def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int
     print(format_table(results, title=f"{task.name}, small dataset, cpu scale (normalized reward: "
                                       f"safe episodes of the data span {rl.reward_min:.0f}-{rl.reward_max:.0f})"))
     sdt, bc = results[0]["summary"], results[1]["summary"]
-    verdict = ("SDT beats BC-safe" if (sdt["rate"] >= bc["rate"] and sdt["reward"] > bc["reward"] + 0.05)
-               or sdt["rate"] > bc["rate"] + 0.1 else "SDT does not clearly beat BC-safe here")
+    print(f"\n{verdict(sdt, bc)}")
     total = time.perf_counter() - t_start
-    print(f"\n{verdict}.  Wall time {total / 60:.1f} min (" +
+    print(f"Wall time {total / 60:.1f} min (" +
           ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()) + f").  Runs in {out}")
     atomic_write_bytes(out / "demo.json", json.dumps({"results": results, "timings": timings, "wall_s": total},
                                                      indent=2).encode())

@@ -44,7 +44,7 @@ class EvalConfig:
     targets: str = "data"  # defaults: "data" (the training data's best safe episodes) or "paper" (Appendix A)
     schedule: str = "fixed"  # target suffix over time: fixed, linear, mean or max (Section 5.4)
     target_cost: float = 0.0  # cost-to-go target of cost-conditioned baselines
-    sample: bool = False  # sample actions as Algorithm 1 writes; default: the mean, as OSRL's evaluation
+    sample: bool = True  # sample actions as Algorithm 1 does; False: the mean action (OSRL's evaluation)
 
 
 # ---------------------------------------------------------------------------- policies

@@ -107,7 +107,11 @@ class CPQConfig(AgentConfig):
     samples: int = 10  # policy actions per state tested for being OOD
     ood_quantile: float = 0.75  # actions with a VAE KL above this quantile are OOD
     qc_scalar: float = 1.5  # kappa_c = qc_scalar * kappa
-    penalty_gradient: bool = True  # False: OSRL's code, whose penalty (target net, no_grad) is inert
+    # True: the CPQ paper's penalty on the trained cost critic (stuck at d = 0: the policy gets
+    # no gradient once every cost estimate exceeds 0, docs/baselines-offline-rl.md).  False,
+    # the default: OSRL's code, which the paper's CPQ numbers come from (its penalty, taken
+    # from the target network without gradient, is inert).
+    penalty_gradient: bool = False
 
 
 # `cpu` trains in minutes on 2 cores; `paper` is OSRL's (ensembles of 2 per critic head;

@@ -104,6 +104,7 @@ class Sequences:
         self.costs = relabeled.relabeled_cost.astype(np.float32)  # the relabeled (non-Markovian) cost
         self.next_states = norm.states(dataset.next_observations)
         self.terminals = dataset.terminals.astype(np.float32)
+        self.timeouts = dataset.timeouts.astype(np.float32)
         remaining = (self.episode_end - np.arange(len(episode_of_step))).astype(np.float64)
         self.cond["avg_reward"] = norm.returns(relabeled.returns_to_go / remaining)  # RvS: mean future reward
         keep = np.ones(len(starts), dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool)
@@ -136,6 +137,7 @@ class Sequences:
             "costs": torch.from_numpy(self.costs[rows]),
             "next_states": torch.from_numpy(self.next_states[rows]),
             "dones": torch.from_numpy(self.terminals[rows]),
+            "timeouts": torch.from_numpy(self.timeouts[rows]),  # time-limit ends (not terminal)
         }
 
     def sample_steps(self, rng: np.random.Generator, batch: int, tokens) -> Dict[str, torch.Tensor]:

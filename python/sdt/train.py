@@ -107,7 +107,7 @@ class TrainConfig:
 
 # Budgets: `cpu` trains in minutes on 2 cores; `paper` is OSRL's CDT (for a GPU).
 SCALES = {
-    "cpu": {"transformer": dict(steps=8000, batch_size=64, lr=3e-4, warmup=500),
+    "cpu": {"transformer": dict(steps=6000, batch_size=64, lr=3e-4, warmup=500),
             "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0),
             "agent": dict(steps=5000, batch_size=256, lr=1e-3, warmup=0)},  # 1-5 min (docs/baselines-offline-rl.md)
     "paper": {"transformer": dict(steps=200000, batch_size=2048, lr=1e-4, warmup=500),
@@ -309,17 +309,20 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
     return run
 
 
-def data_targets(rl, top: float = 0.2) -> dict:
-    """Evaluation targets from the data: the median return and median suffix (episode
-    robustness) of the best `top` share, by return, of the satisfying episodes.  The
-    paper's per-task targets were chosen for DSRL's datasets; these ask for what the
-    best safe behaviour in this dataset achieves."""
+def data_targets(rl, top: float = 0.2, margin: float = 0.75) -> dict:
+    """Evaluation targets from the data: the median return of the best `top` share (by
+    return) of the satisfying episodes, and the `margin` quantile of the satisfying
+    episodes' suffix (episode robustness).  SDT's achieved suffix falls short of its
+    target (about half to two thirds of it here, docs/sdt.md), so the target asks for the
+    margin of the careful safe episodes.  The paper's per-task targets were chosen for
+    DSRL's datasets and do not transfer to ours."""
     R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
     if R.size == 0:
         return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
     best = R >= np.quantile(R, 1 - top)
-    return {"return": float(np.median(R[best])), "suffix": float(np.median(S[best])),
-            "rule": f"median return and suffix of the top {int(100 * top)}% (by return) of the satisfying episodes"}
+    return {"return": float(np.median(R[best])), "suffix": float(np.quantile(S, margin)),
+            "rule": f"median return of the top {int(100 * top)}% (by return) of the satisfying episodes, "
+                    f"{int(100 * margin)}th percentile of their suffix"}
 
 
 def safe_suffix_stats(rl, ds) -> dict:
