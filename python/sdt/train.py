@@ -335,14 +335,11 @@ def safe_suffix_stats(rl, ds) -> dict:
         table[row, :n] = rl.suffix[s:s + n]
     if table.shape[0] == 0:
         return {"mean": [], "max": []}
-    finite = np.where(np.isfinite(table), table, np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            mean, mx = np.nanmean(finite, axis=0), np.nanmax(finite, axis=0)
-    return {"mean": np.nan_to_num(mean).tolist(), "max": np.nan_to_num(mx).tolist()}
+    valid = np.isfinite(table)  # shorter episodes leave NaN; empty windows can give inf
+    count = valid.sum(axis=0)
+    mean = np.where(count > 0, np.where(valid, table, 0.0).sum(axis=0) / np.maximum(count, 1), 0.0)
+    mx = np.where(count > 0, np.where(valid, table, -np.inf).max(axis=0), 0.0)
+    return {"mean": mean.tolist(), "max": mx.tolist()}
 
 
 def _append_csv(path: Path, row: dict) -> None:

@@ -201,3 +201,18 @@ def test_evaluation_records_match_an_offline_recomputation(tmp_path, tiny_data):
     again = evaluate(run, EvalConfig(episodes=2, seeds=(0,), workers=1))
     assert [r["return"] for r in again["episodes"]] == [r["return"] for r in res["episodes"]]
     assert stlrob.compile(get_task("BallRun").spec).signals == ("bndry", "vel")
+
+
+def test_safe_suffix_statistics_per_step():
+    from types import SimpleNamespace
+
+    from sdt.train import data_targets, safe_suffix_stats
+
+    rl = SimpleNamespace(satisfied=np.array([True, False, True]), suffix=np.array([1.0, 2, 3, 9, 9, 4, np.inf]),
+                         episode_return=np.array([10.0, 50.0, 30.0]), robustness=np.array([1.0, 9.0, 4.0]))
+    ds = SimpleNamespace(episode_starts=np.array([0, 3, 5]), episode_lengths=np.array([3, 2, 2]))
+    stats = safe_suffix_stats(rl, ds)  # the unsafe episode is left out; inf is not a value
+    assert stats == {"mean": [2.5, 2.0, 3.0], "max": [4.0, 2.0, 3.0]}
+    t = data_targets(rl, top=0.5, margin=0.75)
+    assert t["return"] == 30.0  # the best half of the satisfying episodes by return
+    assert t["suffix"] == pytest.approx(np.quantile([1.0, 4.0], 0.75))
