@@ -85,6 +85,8 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads (0: torch's default)
     log_every: int = 100  # steps between metrics rows
     checkpoint_every: int = 1000  # steps between checkpoints
+    eval_every: int = 0  # steps between short evaluations (0: none); training pauses meanwhile
+    eval_episodes: int = 4  # episodes of each periodic evaluation (one seed, one env worker)
     resume: bool = False  # continue the run in run_dir from its checkpoint
 
     def resolved(self) -> "TrainConfig":
@@ -302,11 +304,23 @@ def train(cfg: TrainConfig, data=None, progress: bool = True) -> Path:
                 bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k in ("nll", "mse", "entropy")})
         if bar is not None:
             bar.update(1)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps or (cfg.eval_every and step % cfg.eval_every == 0):
             save()
+        if cfg.eval_every and step % cfg.eval_every == 0:
+            _append_csv(run / "evals.csv", {"step": step, **_quick_eval(run, cfg.eval_episodes)})
+            model.train()
     if bar is not None:
         bar.close()
     return run
+
+
+def _quick_eval(run: Path, episodes: int) -> dict:
+    """A few episodes with the last checkpoint (the measured-facts note: evaluating beside
+    training on 2 cores slowed it 5x, so training waits)."""
+    from .evaluate import EvalConfig, evaluate
+
+    s = evaluate(run, EvalConfig(episodes=episodes, seeds=(0,), workers=1), progress=False)["summary"]
+    return {k: s[k] for k in ("reward", "cost", "rate", "robustness")}
 
 
 def data_targets(rl, top: float = 0.2, margin: float = 0.75) -> dict:

@@ -216,3 +216,12 @@ def test_safe_suffix_statistics_per_step():
     t = data_targets(rl, top=0.5, margin=0.75)
     assert t["return"] == 30.0  # the best half of the satisfying episodes by return
     assert t["suffix"] == pytest.approx(np.quantile([1.0, 4.0], 0.75))
+
+
+def test_periodic_evaluation_is_logged(tmp_path, tiny_data):
+    import csv
+
+    run = train(_tiny_cfg(tmp_path, steps=4, eval_every=2, eval_episodes=1), data=tiny_data, progress=False)
+    rows = list(csv.DictReader((run / "evals.csv").open()))
+    assert [int(r["step"]) for r in rows] == [2, 4]
+    assert all(0.0 <= float(r["rate"]) <= 1.0 for r in rows)
