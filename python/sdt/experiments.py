@@ -64,8 +64,8 @@ class Cell:
 # ---------------------------------------------------------------------------- grids
 
 
-def _cells(tasks, methods, seeds, algo_of=lambda m: m, train=lambda m, t: (), eval=lambda m, t: ()):
-    return [Cell(t, m, s, algo_of(m), tuple(train(m, t)), tuple(eval(m, t))) for t in tasks for m in methods
+def _cells(tasks, methods, seeds, algo_of=lambda m: m, train=lambda m, t: (), evaluation=lambda m, t: ()):
+    return [Cell(t, m, s, algo_of(m), tuple(train(m, t)), tuple(evaluation(m, t))) for t in tasks for m in methods
             for s in seeds]
 
 
@@ -81,7 +81,7 @@ def grid_ablation_tokens(seeds):
 def grid_ablation_suffix(seeds):
     schedules = ("fixed", "linear", "mean", "max")
     return _cells(RUN_TASKS + CIRCLE_TASKS, [f"sdt ({s})" for s in schedules], seeds, algo_of=lambda m: "sdt",
-                  eval=lambda m, t: [("schedule", m.split("(")[1].rstrip(")"))])
+                  evaluation=lambda m, t: [("schedule", m.split("(")[1].rstrip(")"))])
 
 
 PREDICATE_SCALES = ((1, 1), (1, 10), (1, 100), (10, 1), (100, 1))

@@ -21,6 +21,7 @@ import numpy as np
 from . import STLSyntaxError, compile, parse
 
 MAX_SPEC_BYTES = 1_000_000
+MAX_CSV_BYTES = 1 << 30  # a CSV trajectory is read into memory: bound it
 
 
 class UserError(Exception):
@@ -68,6 +69,8 @@ def load_trajectory(path: str, signals: Optional[List[str]]):
     suffix = p.suffix.lower()
     try:
         if suffix == ".csv":
+            if p.stat().st_size > MAX_CSV_BYTES:
+                raise UserError(f"{path}: CSV larger than {MAX_CSV_BYTES} bytes; use .npy or .npz for large trajectories")
             return _read_csv(p.read_text(), path)
         if suffix == ".npz":
             with np.load(p, allow_pickle=False) as z:
