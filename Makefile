@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml CMakeLists.txt $(wildcard cpp/*/*.cpp cpp/*/*.hpp)
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/stlrob eval "G(x < 1 & (!(v < 2) -> F[1,5] v < 2))" examples/traj.csv --prefix
+	$(BIN)/sdt demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
