@@ -91,3 +91,22 @@ def test_whole_trace_prefix_equals_the_streaming_monitor_over_many_chunks(formul
     mon = m.online()
     streamed = np.array([mon.push(r) for r in rows])
     np.testing.assert_array_equal(m.prefix(rows), streamed)
+
+
+@pytest.mark.parametrize("boundary", ["clip", "pad"])
+@pytest.mark.parametrize("formula", [
+    "G(x<1 & (!(v<2) -> F[1,5] v<2))",
+    "F[0,300](x > 0) & G[2,inf](v > -1)",
+    "(x>0) U[0,20] (v>0) | !(v > 0 U x > 1)",
+    "G(F(x > 1) -> F[3,inf](v < 0 U[2,9] x > 0))",  # scans nested in scans
+    "F[2,5](G[1,inf](x > -1.5)) <-> G[0,40](x - v < 2)",
+])
+def test_chunked_signal_equals_the_whole_trace_evaluation(formula, boundary):
+    # Long future-only traces are evaluated backwards in cache-sized chunks whose scans
+    # restart from carried values (docs/engine.md); the whole-trace evaluation is the
+    # reference here (itself checked against tests/reference.py on short traces).
+    m = stlrob.compile(formula, signals=("x", "v"), boundary=boundary)
+    rows = np.round(RNG.normal(size=(50_000, 2)), 1)
+    chunked = m._core.run(0, rows)
+    whole = m._core.run(0, rows, chunked=False)
+    np.testing.assert_array_equal(chunked, whole)

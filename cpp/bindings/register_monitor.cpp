@@ -58,14 +58,16 @@ class PyMonitor {
             bool check_nan)
       : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max, check_nan)), pool_(prog_) {}
 
-  py::array_t<double> run(int what, const Rows& rows) {
+  py::array_t<double> run(int what, const Rows& rows, bool chunked) {
     const Trace tr = as_trace(rows, prog_->n_columns);
     py::array_t<double> out(tr.rows);
     double* dst = out.mutable_data();
     {
       py::gil_scoped_release nogil;
       std::unique_ptr<Evaluator> ev = pool_.acquire();
+      ev->set_chunking(chunked);
       ev->run(static_cast<Output>(what), tr, dst);  // on an exception the evaluator is dropped
+      ev->set_chunking(true);
       pool_.release(std::move(ev));
     }
     return out;
@@ -137,8 +139,8 @@ void register_monitor(py::module_& m) {
            py::arg("n_columns"), py::arg("boundary"), py::arg("strict_until"), py::arg("rho_max"),
            py::arg("check_nan") = true,
            "check_nan=False: no NaN errors; NaN signal values and NaN arithmetic results are read as 0")
-      .def("run", &PyMonitor::run, py::arg("what"), py::arg("rows"),
-           "what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns) float64")
+      .def("run", &PyMonitor::run, py::arg("what"), py::arg("rows"), py::arg("chunked") = true,
+           "what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns) float64; chunked=False: whole-trace only")
       .def("batch", &PyMonitor::batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("threads"),
            "what: 0 signal, 1 suffix, 2 prefix, -1 robustness per episode")
       .def("analysis", &PyMonitor::analysis);

@@ -75,6 +75,17 @@ Evaluator::Evaluator(std::shared_ptr<const Program> program) : prog_(std::move(p
   own_slot_.resize(n);
   for (int32_t k = 0; k < n; ++k) own_slot_[k] = k;
   fast_prefix_ = prog_->has_future && fast_prefix_applies(*prog_);
+  // Chunked signals: future-only formulas whose windows look at most a chunk ahead.
+  chunk_lookahead_ = prog_->has_past ? -1 : 0;
+  std::vector<int64_t> need(n, 0);  // lookahead each node needs beyond a chunk
+  for (int32_t k = n - 1; k >= 0; --k) {
+    const Node& nd = prog_->nodes[k];
+    const int64_t reach = nd.op == Op::Future ? (nd.hi == kInf ? nd.lo : nd.hi) : 0;
+    for (int32_t c : {nd.lhs, nd.rhs})
+      if (c >= 0) need[c] = std::max(need[c], need[k] + reach);
+  }
+  for (int32_t k = 0; k < n && chunk_lookahead_ >= 0; ++k) chunk_lookahead_ = std::max(chunk_lookahead_, need[k]);
+  if (chunk_lookahead_ > kChunk / 8) chunk_lookahead_ = -1;  // else the overlap of chunks costs more than it saves
   buffers_.resize(std::max<size_t>(n_slots_, prog_->nodes.size()));
   capacity_.assign(buffers_.size(), 0);
   if (prog_->has_past) mirror_ = std::make_shared<const Program>(prog_->mirrored());
@@ -126,7 +137,7 @@ int64_t fused_column(const double* col, int64_t stride, int64_t n, double* out, 
   return bad ? first_nan(out, n) : -1;
 }
 
-const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool keep_all) {
+const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool keep_all, const Carries* carries) {
   const Program& prog = *prog_;
   // keep_all: every node in its own buffer, columns and constants materialized (for
   // fast_prefix, which reads every node's signal).
@@ -223,6 +234,13 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
           if (nd.hi != kInf && nd.hi > nd.lo) {
             if (nd.agg == Agg::Min) sliding_window<Agg::Min>(x, M, nd.lo, nd.hi, dir, opt.boundary, empty, out, g, h);
             else sliding_window<Agg::Max>(x, M, nd.lo, nd.hi, dir, opt.boundary, empty, out, g, h);
+          } else if (dir > 0 && nd.hi == kInf && carries != nullptr) {
+            // An unbounded window resumed at its exact end: V[i] = agg(x[i + a], V[i + 1]).
+            double acc = carries->value[k];
+            for (int64_t i = carries->end[k] - 1; i >= 0; --i) {
+              acc = nd.agg == Agg::Min ? std::min(acc, x[i + nd.lo]) : std::max(acc, x[i + nd.lo]);
+              out[i] = acc;
+            }
           } else if (dir > 0) {  // a shift or an unbounded window
             View<1, const double> in{x};
             View<1, double> dst{out};
@@ -237,6 +255,11 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
           break;
         }
         case Op::UntilInf:
+          if (carries != nullptr) {  // resume at the exact end: see signal_chunked
+            until_kernel(View<1, const double>{x}, View<1, const double>{y}, kUnbounded, 0, carries->end[k] - 1,
+                         opt.strict_until, carries->value[k], View<1, double>{out});
+            break;
+          }
           until_kernel(View<1, const double>{x}, View<1, const double>{y}, M - 1, 0, M - 1, opt.strict_until, 0.0,
                        View<1, double>{out});
           break;
@@ -259,12 +282,62 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
 
 void Evaluator::signal(const Trace& trace, double* out) {
   if (trace.rows <= 0) throw std::invalid_argument("empty trajectory");
+  if (chunking_ && chunk_lookahead_ >= 0 && trace.rows > 4 * kChunk) {
+    try {
+      signal_chunked(trace, out);
+      return;
+    } catch (const NanError&) {  // report the first NaN of the whole trace, as below
+      if (prog_->options.check_nan) evaluate(trace, out);
+      throw;
+    }
+  }
   if (prog_->pad_front == 0 && prog_->pad_back == 0) {
     evaluate(trace, out);  // the root writes straight into out
     return;
   }
   const double* root = evaluate(trace);
   std::copy_n(root + prog_->pad_front, trace.rows, out);
+}
+
+// Future-only formulas on long traces, backwards over chunks of kChunk outputs, so that
+// every buffer stays in cache.  A chunk [c0, c1) is evaluated on the rows [c0, e) with
+// e = c1 + lookahead; a node's values are exact up to its `end` (e, minus what its windows
+// look ahead), which covers what its parents read, and unbounded scans restart at their
+// end from the value the later chunk computed there (their carry).
+void Evaluator::signal_chunked(const Trace& trace, double* out) {
+  const Program& prog = *prog_;
+  const int32_t n = static_cast<int32_t>(prog.nodes.size());
+  const int64_t T = trace.rows;
+  Carries carries{std::vector<int64_t>(n), std::vector<double>(n, 0.0)};
+  std::vector<int64_t> next_end(n);
+  auto ends = [&](int64_t c0, int64_t e, std::vector<int64_t>& end) {  // local exact ends
+    for (int32_t k = 0; k < n; ++k) {
+      const Node& nd = prog.nodes[k];
+      int64_t x = e - c0;
+      for (int32_t c : {nd.lhs, nd.rhs})
+        if (c >= 0) x = std::min(x, end[c]);
+      if (nd.op == Op::Future) x -= nd.hi == kInf ? nd.lo : nd.hi;
+      end[k] = e == T ? e - c0 : x;  // at the end of the trace every value is exact
+    }
+  };
+  for (int64_t c1 = T; c1 > 0;) {
+    const int64_t c0 = std::max<int64_t>(0, c1 - kChunk);
+    const int64_t e = std::min(T, c1 + chunk_lookahead_);
+    ends(c0, e, carries.end);
+    Trace part{trace.data + c0 * trace.cols, e - c0, trace.cols};
+    evaluate(part, nullptr, /*keep_all=*/true, e == T ? nullptr : &carries);  // the last chunk ends the trace
+    const double* root = buffers_[own_slot_[n - 1]].get();
+    std::copy_n(root, c1 - c0, out + c0);
+    if (c0 == 0) break;
+    // The next chunk's scans restart at their exact ends, inside this chunk.
+    const int64_t c0n = std::max<int64_t>(0, c0 - kChunk);
+    ends(c0n, std::min(T, c0 + chunk_lookahead_), next_end);
+    for (int32_t k = 0; k < n; ++k) {
+      const int64_t pos = c0n + next_end[k];  // absolute
+      if (pos >= c0 && pos < c0 + carries.end[k]) carries.value[k] = buffers_[own_slot_[k]][pos - c0];
+    }
+    c1 = c0;
+  }
 }
 
 void Evaluator::suffix(const Trace& trace, double* out) {

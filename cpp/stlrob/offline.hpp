@@ -44,12 +44,22 @@ class Evaluator {
   void suffix(const Trace& trace, double* out);
   void prefix(const Trace& trace, double* out);
   void run(Output what, const Trace& trace, double* out);
+  // Whether long traces are evaluated in cache-sized chunks (default; for tests).
+  void set_chunking(bool on) { chunking_ = on; }
 
  private:
   // Evaluate every node of `prog` over the (padded) trace; returns the root's buffer.
   // Evaluate every node over the (padded) trace; returns the root's values.  With
   // root_out (only when there is no padding) the root is written there.
-  const double* evaluate(const Trace& trace, double* root_out = nullptr, bool keep_all = false);
+  // Where a chunk's unbounded scans restart (local index of their exact end) and from what.
+  struct Carries {
+    std::vector<int64_t> end;
+    std::vector<double> value;
+  };
+  static constexpr int64_t kChunk = 4096;
+  const double* evaluate(const Trace& trace, double* root_out = nullptr, bool keep_all = false,
+                         const Carries* carries = nullptr);
+  void signal_chunked(const Trace& trace, double* out);
   double* buffer(int32_t slot, int64_t size);  // uninitialized, reused between calls
   double* scratch(int32_t which, int64_t size);
   std::shared_ptr<const Program> prog_;
@@ -62,6 +72,8 @@ class Evaluator {
   std::vector<uint8_t> lazy_, no_lazy_;
   std::vector<int32_t> own_slot_;
   bool fast_prefix_ = false;
+  int64_t chunk_lookahead_ = -1;  // -1: whole-trace evaluation only
+  bool chunking_ = true;
   int32_t n_slots_ = 0;
   MonoWedge wedge_;
 };

@@ -16,8 +16,8 @@ class Monitor:
     def __init__(self, nodes: Sequence[NodeTuple], n_columns: int, boundary: int, strict_until: bool,
                  rho_max: float, check_nan: bool = True) -> None:
         """check_nan=False: no NaN errors; NaN signal values and NaN arithmetic results are read as 0."""
-    def run(self, what: int, rows: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        """what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns)."""
+    def run(self, what: int, rows: npt.NDArray[np.float64], chunked: bool = True) -> npt.NDArray[np.float64]:
+        """what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns); chunked=False: whole-trace only."""
     def batch(self, what: int, rows: npt.NDArray[np.float64], lengths: List[int],
               threads: int) -> npt.NDArray[np.float64]:
         """what: 0 signal, 1 suffix, 2 prefix (one value per row), -1 robustness (one per episode)."""
