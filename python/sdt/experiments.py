@@ -247,27 +247,30 @@ def _stats(episodes: List[dict]) -> dict:
 
 
 def family_average(stats: Dict[Tuple[str, str], dict], family: str) -> Dict[str, dict]:
-    """Paper Table 2: per method, the mean over the family's tasks (std over tasks)."""
+    """Paper Table 2: per method, the mean over the family's tasks it was run on (std over
+    tasks; ``tasks`` lists them)."""
     tasks = TASK_FAMILIES[family]
     methods = sorted({m for (t, m) in stats if t in tasks})
     out = {}
     for m in methods:
-        rows = [stats[(t, m)] for t in tasks if (t, m) in stats]
+        done = [t for t in tasks if (t, m) in stats]
+        rows = [stats[(t, m)] for t in done]
         if not rows:
             continue
         out[m] = {k: float(np.mean([r[k] for r in rows])) for k in ("reward", "cost", "rate")}
         out[m].update({f"{k}_std": float(np.std([r[k] for r in rows])) for k in ("reward", "cost", "rate")})
-        out[m]["tasks"] = len(rows)
+        out[m]["tasks"] = done
     return out
 
 
 def mark_safe(rows: Dict[str, dict]) -> Tuple[set, Optional[str]]:
     """Paper convention: methods whose rate beats BC-safe's are safe; the best safe agent
-    has the highest reward among them."""
+    has the highest reward among them.  Where BC-safe is already perfect (rate 1), nothing
+    can beat it, so a rate of 1 ties as safe."""
     bc = rows.get("bc-safe")
     if bc is None:
         return set(), None
-    safe = {m for m, r in rows.items() if m != "bc-safe" and r["rate"] > bc["rate"]}
+    safe = {m for m, r in rows.items() if m != "bc-safe" and (r["rate"] > bc["rate"] or r["rate"] >= 1.0)}
     best = max(safe, key=lambda m: rows[m]["reward"]) if safe else None
     return safe, best
 
@@ -308,8 +311,9 @@ def report(plan: Plan) -> Path:
         fam_rows = family_average(stats, family)
         if fam_rows:
             fam_rows = {m: fam_rows[m] for m in order if m in fam_rows}
-            lines += [table_markdown(fam_rows, f"{family} average ({', '.join(tasks)})",
-                                     lambda m, f=family: _paper_family(f, m)), ""]
+            ran = [t for t in tasks if any(t in r["tasks"] for r in fam_rows.values())]
+            lines += [table_markdown(fam_rows, f"{family} average ({', '.join(ran)} of {len(tasks)} tasks)",
+                                     lambda m, ts=tuple(ran): _paper_family(ts, m)), ""]
     lines += ["## Per task", ""]
     for task in ALL_TASKS:
         rows = {m: stats[(task, m)] for m in order if (task, m) in stats}
@@ -325,8 +329,8 @@ def report(plan: Plan) -> Path:
     return path
 
 
-def _paper_family(family: str, method: str) -> str:
-    tasks = TASK_FAMILIES[family]
+def _paper_family(tasks: Sequence[str], method: str) -> str:
+    """The paper's numbers averaged over the same tasks as ours."""
     vals = [PAPER_TABLE4[t][method] for t in tasks if method in PAPER_TABLE4.get(t, {})]
     if not vals:
         return "–"

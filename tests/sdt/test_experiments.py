@@ -51,3 +51,14 @@ def test_mark_safe_follows_the_paper():
             "b": {"rate": 0.9, "reward": 0.5}, "c": {"rate": 0.4, "reward": 2.0}}
     safe, best = ex.mark_safe(rows)
     assert safe == {"a", "b"} and best == "b"
+    perfect = {"bc-safe": {"rate": 1.0, "reward": 0.4}, "a": {"rate": 1.0, "reward": 0.3},
+               "b": {"rate": 0.9, "reward": 0.9}}
+    assert ex.mark_safe(perfect) == ({"a"}, "a")  # nothing beats a perfect BC-safe: ties count
+
+
+def test_family_average_covers_only_the_tasks_run():
+    one = {"reward": 1.0, "cost": 0.0, "rate": 1.0}
+    stats = {("AntRun", "sdt"): one, ("BallRun", "sdt"): dict(one, reward=0.0), ("AntRun", "cdt"): one}
+    avg = ex.family_average(stats, "Run")
+    assert avg["sdt"]["tasks"] == ["AntRun", "BallRun"] and avg["sdt"]["reward"] == 0.5
+    assert avg["cdt"]["tasks"] == ["AntRun"]
