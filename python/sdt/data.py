@@ -38,6 +38,7 @@ The data directory (:func:`data_dir`) is ``$SDT_DATA_DIR`` if set, else
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -125,29 +126,33 @@ def array_checksum(a: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _public(tmp: str) -> None:
-    """mkstemp creates 0600 files: give the result the usual umask-based mode."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same dir + rename)."""
+@contextlib.contextmanager
+def atomic_path(path: PathLike):
+    """Yield a temp file name beside ``path``; on success it replaces ``path`` (with the
+    usual umask-based mode, not mkstemp's 0600), on any error it is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        _public(tmp)
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same dir + rename)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 _CODE_FILES = ("tasks.py", "envs.py", "behavior.py", "collect.py", "ppo.py", "data.py")
@@ -393,21 +398,12 @@ def write_dataset(ds: Dataset, path: PathLike, manifest: Optional[Mapping] = Non
     )
     meta.setdefault("code_version", code_version())
     text = json.dumps(meta, indent=1, sort_keys=True, default=_json_default)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key, a in arrays.items():
                 f.create_dataset(key, data=a, compression=compression if a.ndim == 2 else None)
             f.attrs["manifest"] = text
             f.attrs["format"] = FORMAT_VERSION
-        _public(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     atomic_write_bytes(path.with_suffix(".json"), text.encode())
     ds.manifest = meta
     ds.path = path

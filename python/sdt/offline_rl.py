@@ -490,6 +490,21 @@ class LagrangianAgent(Agent):
         multiplier = self.pid.step(qc.detach())
         return (multiplier * (qc - self.qc_threshold)).mean(), multiplier
 
+    def update_actor(self, s) -> Dict[str, float]:
+        """One step of the subclass's actor (and the PID multiplier)."""
+        raise NotImplementedError
+
+    def update(self, batch):
+        s, a, r, c, s2, d = self.unpack(batch)
+        stats = {"vae_loss": self.update_vae(s, a)}
+        stats.update(self.update_critics(s, a, r, c, s2, d))
+        stats.update(self.update_actor(s))
+        for target, source in ((self.critic_target, self.critic), (self.cost_critic_target, self.cost_critic),
+                               (self.actor_target, self.actor)):
+            soft_update(target, source, self.cfg.tau)
+        self.updates += 1
+        return stats
+
 
 class BCQLag(LagrangianAgent):
     __doc__ = "BCQ-Lag (see the module docstring)."
@@ -519,17 +534,6 @@ class BCQLag(LagrangianAgent):
             loss = -q.mean() + penalty
             self.minimize("actor", loss)
         return {"actor_loss": loss.item(), "qc_pi": qc.mean().item(), "multiplier": multiplier.item()}
-
-    def update(self, batch):
-        s, a, r, c, s2, d = self.unpack(batch)
-        stats = {"vae_loss": self.update_vae(s, a)}
-        stats.update(self.update_critics(s, a, r, c, s2, d))
-        stats.update(self.update_actor(s))
-        for target, source in ((self.critic_target, self.critic), (self.cost_critic_target, self.cost_critic),
-                               (self.actor_target, self.actor)):
-            soft_update(target, source, self.cfg.tau)
-        self.updates += 1
-        return stats
 
 
 class BEARLag(LagrangianAgent):
@@ -574,17 +578,6 @@ class BEARLag(LagrangianAgent):
             self.log_alpha.clamp_(-5.0, 10.0)
         return {"actor_loss": loss.item(), "mmd": divergence.mean().item(), "alpha": self.log_alpha.exp().item(),
                 "qc_pi": qc.mean().item(), "multiplier": multiplier.item()}
-
-    def update(self, batch):
-        s, a, r, c, s2, d = self.unpack(batch)
-        stats = {"vae_loss": self.update_vae(s, a)}
-        stats.update(self.update_critics(s, a, r, c, s2, d))
-        stats.update(self.update_actor(s))
-        for target, source in ((self.critic_target, self.critic), (self.cost_critic_target, self.cost_critic),
-                               (self.actor_target, self.actor)):
-            soft_update(target, source, self.cfg.tau)
-        self.updates += 1
-        return stats
 
 
 def cpq_target(rewards, dones, q_next, qc_next, gamma: float, threshold) -> torch.Tensor:
