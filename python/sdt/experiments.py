@@ -74,6 +74,12 @@ def grid_table2(seeds):
     return _cells(non_reach, TABLE2_METHODS, seeds) + _cells(REACH_TASKS, COST_FREE, seeds)
 
 
+def grid_table2_mean(seeds):
+    """table2's runs evaluated with the policy's mean action (OSRL's evaluation) instead of
+    a sampled one (Algorithm 1): the same training runs, evaluation only."""
+    return [replace(c, eval=(("sample", False),)) for c in grid_table2(seeds)]
+
+
 def grid_ablation_tokens(seeds):
     return _cells(RUN_TASKS + CIRCLE_TASKS, ("sdt", "sdt-no-prefix", "sdt-no-suffix", "sdt-no-both"), seeds)
 
@@ -99,6 +105,7 @@ def grid_predicate_scaling(seeds):
 
 GRIDS: Dict[str, Callable] = {
     "table2": grid_table2,
+    "table2-mean": grid_table2_mean,
     "ablation-tokens": grid_ablation_tokens,
     "ablation-suffix": grid_ablation_suffix,
     "predicate-scaling": grid_predicate_scaling,

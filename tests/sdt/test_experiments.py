@@ -62,3 +62,10 @@ def test_family_average_covers_only_the_tasks_run():
     avg = ex.family_average(stats, "Run")
     assert avg["sdt"]["tasks"] == ["AntRun", "BallRun"] and avg["sdt"]["reward"] == 0.5
     assert avg["cdt"]["tasks"] == ["AntRun"]
+
+
+def test_table2_mean_reuses_the_table2_runs():
+    plain, mean = ex.make_plan("table2", seeds=(0,)), ex.make_plan("table2-mean", seeds=(0,))
+    assert [c.run_name() for c in plain.cells] == [c.run_name() for c in mean.cells]
+    assert all(dict(c.eval) == {"sample": False} for c in mean.cells)
+    assert plain.out != mean.out
