@@ -90,6 +90,12 @@ def grid_ablation_suffix(seeds):
                   evaluation=lambda m, t: [("schedule", m.split("(")[1].rstrip(")"))])
 
 
+def grid_dt_reward_prefix(seeds):
+    """Paper Appendix C (there on D4RL MuJoCo, which cannot be fetched here): DT with and
+    without a reward-prefix token, on our tasks."""
+    return _cells(RUN_TASKS + CIRCLE_TASKS, ("dt", "dt-reward-prefix"), seeds)
+
+
 PREDICATE_SCALES = ((1, 1), (1, 10), (1, 100), (10, 1), (100, 1))
 
 
@@ -109,6 +115,7 @@ GRIDS: Dict[str, Callable] = {
     "ablation-tokens": grid_ablation_tokens,
     "ablation-suffix": grid_ablation_suffix,
     "predicate-scaling": grid_predicate_scaling,
+    "dt-reward-prefix": grid_dt_reward_prefix,
 }
 EXPERIMENTS = tuple(GRIDS) + ("alignment", "data")
 

@@ -69,3 +69,8 @@ def test_table2_mean_reuses_the_table2_runs():
     assert [c.run_name() for c in plain.cells] == [c.run_name() for c in mean.cells]
     assert all(dict(c.eval) == {"sample": False} for c in mean.cells)
     assert plain.out != mean.out
+
+
+def test_dt_reward_prefix_grid():
+    cells = ex.make_plan("dt-reward-prefix", tasks=["BallRun"], seeds=(0,)).cells
+    assert [c.algo for c in cells] == ["dt", "dt-reward-prefix"]
