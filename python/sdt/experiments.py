@@ -326,7 +326,7 @@ def report(plan: Plan) -> Path:
         if fam_rows:
             fam_rows = {m: fam_rows[m] for m in order if m in fam_rows}
             ran = [t for t in tasks if any(t in r["tasks"] for r in fam_rows.values())]
-            lines += [table_markdown(fam_rows, f"{family} average ({', '.join(ran)} of {len(tasks)} tasks)",
+            lines += [table_markdown(fam_rows, f"{family} average ({', '.join(ran)}: {len(ran)} of {len(tasks)} tasks)",
                                      lambda m, ts=tuple(ran): _paper_family(ts, m)), ""]
     lines += ["## Per task", ""]
     for task in ALL_TASKS:
