@@ -10,23 +10,14 @@ import pytest
 pytest.importorskip("bullet_safety_gym")
 
 from sdt.collect import Preset, collect, get_preset, plan_episodes, thin_grid  # noqa: E402
-from sdt.data import DSRL_KEYS, load_dataset  # noqa: E402
+from sdt.data import _arrays, load_dataset  # noqa: E402
 from sdt.tasks import get_task  # noqa: E402
 
 TINY = Preset("tiny", episodes=8, chunk=2, burst_fraction=0.5, slow_fraction=0.5)
 
 
-def _arrays(ds):
-    out = {k: getattr(ds, k) for k in DSRL_KEYS}
-    out.update({f"s/{k}": v for k, v in ds.signals.items()})
-    out.update({f"c/{k}": v for k, v in ds.cost_components.items()})
-    out.update({f"e/{k}": v for k, v in ds.episode_meta.items()})
-    out["lengths"] = ds.episode_lengths
-    out["behavior"] = ds.episode_behavior
-    return out
-
-
 def _same(a, b):
+    """Every array the dataset file stores (sdt.data's own list of them) is identical."""
     xa, xb = _arrays(a), _arrays(b)
     assert sorted(xa) == sorted(xb)
     for k in xa:
