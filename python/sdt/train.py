@@ -12,7 +12,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, Optional, Tuple
 
@@ -373,8 +373,3 @@ def _progress(total: int, initial: int, enabled: bool, desc: str):
     except ImportError:  # pragma: no cover
         return None
     return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=2.0)
-
-
-def config_fields():
-    """(name, default, comment) of TrainConfig, for the CLI."""
-    return [(f.name, f.default, f.type) for f in fields(TrainConfig)]
