@@ -36,5 +36,5 @@ elseif(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   target_compile_options(_core PRIVATE -O3)
 endif()
 
+# The Python files and the grammar (python/stlrob/stl.lark) go into the wheel as the package.
 install(TARGETS _core DESTINATION stlrob)
-install(FILES grammar/stl.lark DESTINATION stlrob)

@@ -41,6 +41,7 @@ except ImportError as err:
     package = types.ModuleType("stlrob", "stand-in for stlrob without its compiled module")
     package.__path__ = list(spec.submodule_search_locations)
     package.__file__ = spec.origin
+    package.__spec__ = spec  # importlib.resources finds stl.lark through it
     package.ENGINE_IMPORT_ERROR = ENGINE_IMPORT_ERROR
     sys.modules["stlrob"] = package
     package.ast = importlib.import_module("stlrob.ast")

@@ -107,6 +107,6 @@ def test_chunked_signal_equals_the_whole_trace_evaluation(formula, boundary):
     # reference here (itself checked against tests/reference.py on short traces).
     m = stlrob.compile(formula, signals=("x", "v"), boundary=boundary)
     rows = np.round(RNG.normal(size=(50_000, 2)), 1)
-    chunked = m._core.run(0, rows)
-    whole = m._core.run(0, rows, chunked=False)
+    chunked = m._core.run(stlrob._core.What.SIGNAL, rows)
+    whole = m._core.run(stlrob._core.What.SIGNAL, rows, chunked=False)
     np.testing.assert_array_equal(chunked, whole)

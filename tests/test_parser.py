@@ -95,7 +95,7 @@ _VALIDATION = ("empty interval", "is not an integer", "lower bound of an interva
 
 
 def _lark_grammar():
-    return Lark((ROOT / "grammar" / "stl.lark").read_text(), parser="lalr", lexer="basic")
+    return Lark(stlrob.parser.grammar_text(), parser="lalr", lexer="basic")
 
 
 class _BoundedLark(LarkStrategy):

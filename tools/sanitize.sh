@@ -13,8 +13,7 @@ cmake --build "$build" >/dev/null
 # A package directory with the sanitized module, shadowing any installed stlrob.
 pkg="$build/pkg/stlrob"
 rm -rf "$build/pkg" && mkdir -p "$pkg"
-cp python/stlrob/*.py python/stlrob/*.pyi "$pkg"/ 2>/dev/null || cp python/stlrob/*.py "$pkg"/
-cp grammar/stl.lark "$pkg"/
+cp python/stlrob/*.py python/stlrob/*.pyi python/stlrob/stl.lark "$pkg"/
 cp "$build"/_core*.so "$pkg"/
 asan="$(g++ -print-file-name=libasan.so) $(g++ -print-file-name=libstdc++.so)"
 export ASAN_OPTIONS=detect_leaks=0:abort_on_error=1

@@ -17,6 +17,18 @@ using namespace stlrob;
 namespace {
 
 using Rows = py::array_t<double, py::array::c_style | py::array::forcecast>;
+
+// What a call computes: a series (one value per row) or one robustness per episode.
+enum class What { Signal, Suffix, Prefix, Robustness };
+
+Output series(What what) {
+  switch (what) {
+    case What::Signal: return Output::Signal;
+    case What::Suffix: return Output::Suffix;
+    case What::Prefix: return Output::Prefix;
+    default: throw std::invalid_argument("robustness is one value per episode: use batch(), or run(What.SIGNAL)[0]");
+  }
+}
 using NodeTuple = std::tuple<int, int, int, int, double, int, int64_t, int64_t>;
 
 std::shared_ptr<const Program> make_program(const std::vector<NodeTuple>& nodes, int n_columns, int boundary,
@@ -58,7 +70,8 @@ class PyMonitor {
             bool check_nan)
       : prog_(make_program(nodes, n_columns, boundary, strict_until, rho_max, check_nan)), pool_(prog_) {}
 
-  py::array_t<double> run(int what, const Rows& rows, bool chunked) {
+  py::array_t<double> run(What what, const Rows& rows, bool chunked) {
+    const Output output = series(what);
     const Trace tr = as_trace(rows, prog_->n_columns);
     py::array_t<double> out(tr.rows);
     double* dst = out.mutable_data();
@@ -66,22 +79,22 @@ class PyMonitor {
       py::gil_scoped_release nogil;
       std::unique_ptr<Evaluator> ev = pool_.acquire();
       ev->set_chunking(chunked);
-      ev->run(static_cast<Output>(what), tr, dst);  // on an exception the evaluator is dropped
+      ev->run(output, tr, dst);  // on an exception the evaluator is dropped
       ev->set_chunking(true);
       pool_.release(std::move(ev));
     }
     return out;
   }
 
-  py::array_t<double> batch(int what, const Rows& rows, const std::vector<int64_t>& lengths, int threads) {
+  py::array_t<double> batch(What what, const Rows& rows, const std::vector<int64_t>& lengths, int threads) {
     const Trace tr = as_trace(rows, prog_->n_columns);
-    const int64_t n_out = what < 0 ? static_cast<int64_t>(lengths.size()) : tr.rows;
-    py::array_t<double> out(n_out);
+    const bool per_episode = what == What::Robustness;
+    py::array_t<double> out(per_episode ? static_cast<int64_t>(lengths.size()) : tr.rows);
     double* dst = out.mutable_data();
     {
       py::gil_scoped_release nogil;
-      if (what < 0) robustness_batch(prog_, tr, lengths, threads, dst);
-      else run_batch(prog_, static_cast<Output>(what), tr, lengths, threads, dst);
+      if (per_episode) robustness_batch(prog_, tr, lengths, threads, dst);
+      else run_batch(prog_, series(what), tr, lengths, threads, dst);
     }
     return out;
   }
@@ -134,15 +147,21 @@ void register_monitor(py::module_& m) {
     }
   });
 
+  py::enum_<What>(m, "What", "what Monitor.run and Monitor.batch compute")
+      .value("SIGNAL", What::Signal, "rho(phi, t) for every t")
+      .value("SUFFIX", What::Suffix, "rho(s_t..s_{T-1}, 0, phi) for every t")
+      .value("PREFIX", What::Prefix, "rho(s_0..s_t, 0, phi) for every t")
+      .value("ROBUSTNESS", What::Robustness, "rho(phi, 0) of each episode (batch only)");
+
   py::class_<PyMonitor>(m, "Monitor")
       .def(py::init<const std::vector<NodeTuple>&, int, int, bool, double, bool>(), py::arg("nodes"),
            py::arg("n_columns"), py::arg("boundary"), py::arg("strict_until"), py::arg("rho_max"),
            py::arg("check_nan") = true,
            "check_nan=False: no NaN errors; NaN signal values and NaN arithmetic results are read as 0")
       .def("run", &PyMonitor::run, py::arg("what"), py::arg("rows"), py::arg("chunked") = true,
-           "what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns) float64; chunked=False: whole-trace only")
+           "rows: (T, n_columns) float64; chunked=False: whole-trace only")
       .def("batch", &PyMonitor::batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("threads"),
-           "what: 0 signal, 1 suffix, 2 prefix, -1 robustness per episode")
+           "one value per row (SIGNAL, SUFFIX, PREFIX) or per episode (ROBUSTNESS)")
       .def("analysis", &PyMonitor::analysis);
 
   py::class_<PyOnline>(m, "Online")

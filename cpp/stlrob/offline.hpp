@@ -5,31 +5,13 @@
 #include <cstdint>
 #include <memory>
 #include <mutex>
-#include <stdexcept>
-#include <string>
 #include <vector>
 
 #include "stlrob/kernels.hpp"
 #include "stlrob/program.hpp"
+#include "stlrob/trace.hpp"
 
 namespace stlrob {
-
-// A NaN where a real value was required: in a signal (node is a Signal node) or produced
-// by a predicate's arithmetic.  `index` is the sample index in the trajectory.
-struct NanError : std::invalid_argument {
-  NanError(int32_t node_, int64_t index_)
-      : std::invalid_argument("NaN in node " + std::to_string(node_) + " at index " + std::to_string(index_)),
-        node(node_), index(index_) {}
-  int32_t node;
-  int64_t index;
-};
-
-// A trajectory: `rows` samples of `cols` doubles, row-major and contiguous.
-struct Trace {
-  const double* data = nullptr;
-  int64_t rows = 0;
-  int64_t cols = 0;
-};
 
 enum class Output : int32_t { Signal = 0, Suffix = 1, Prefix = 2 };
 
@@ -48,15 +30,14 @@ class Evaluator {
   void set_chunking(bool on) { chunking_ = on; }
 
  private:
-  // Evaluate every node of `prog` over the (padded) trace; returns the root's buffer.
-  // Evaluate every node over the (padded) trace; returns the root's values.  With
-  // root_out (only when there is no padding) the root is written there.
   // Where a chunk's unbounded scans restart (local index of their exact end) and from what.
   struct Carries {
     std::vector<int64_t> end;
     std::vector<double> value;
   };
   static constexpr int64_t kChunk = 4096;
+  // Evaluate every node over the (padded) trace; returns the root's values.  With
+  // root_out (only when there is no padding) the root is written there.
   const double* evaluate(const Trace& trace, double* root_out = nullptr, bool keep_all = false,
                          const Carries* carries = nullptr);
   void signal_chunked(const Trace& trace, double* out);

@@ -4,7 +4,7 @@
 #include <cmath>
 #include <string>
 
-#include "stlrob/offline.hpp"
+#include "stlrob/trace.hpp"
 
 namespace stlrob {
 namespace {
@@ -99,6 +99,9 @@ OnlineMonitor::OnlineMonitor(std::shared_ptr<const Program> program, Anchor anch
                        nd.op == Op::Mul || nd.op == Op::Div || nd.op == Op::Neg || nd.op == Op::Abs;
     expression_[k] = arith && (nd.lhs < 0 || expression_[nd.lhs]) && (nd.rhs < 0 || expression_[nd.rhs]);
   }
+  for (int32_t k = 0; k < n; ++k)
+    if (expression_[k] && prog.options.check_nan) checked_.push_back(k);
+  checked_value_.assign(n, 0.0);
   mode_.assign(n, Mode::Finite);
   for (int32_t k = 0; k < n; ++k) {
     // Future windows asked for a fixed set of positions keep running aggregates; other
@@ -120,17 +123,12 @@ void OnlineMonitor::reset() {
   const int32_t n = static_cast<int32_t>(prog_->nodes.size());
   for (int32_t k = 0; k < n; ++k) {
     buf_[k] = Buf{};
-    if (mode_[k] == Mode::Acc) {
-      const int64_t width = std::max<int64_t>(0, U_[k] - L_[k] + 1);
-      acc_[k].best.assign(width, 0.0);
-      acc_[k].pmin.assign(width, 0.0);
-      acc_[k].has.assign(width, 0);
-      acc_[k].consumed = -1;
-    }
+    acc_[k] = Acc{};  // grown with the positions reached (see compute_acc)
   }
   t_ = R_ = -1;
   n_real_ = 0;
   work_ = 0;
+  broken_ = false;
 }
 
 int64_t OnlineMonitor::memory() const {
@@ -171,14 +169,44 @@ void OnlineMonitor::range(int32_t k, int64_t t, int64_t& lo, int64_t& hi) const 
 }
 
 double OnlineMonitor::push(const double* sample, int64_t row) {
+  if (broken_)
+    throw std::logic_error("stlrob: the online monitor failed in an earlier push and is unusable; call reset()");
   std::copy_n(sample, prog_->n_columns, sample_.begin());
-  if (n_real_ == 0)
-    for (int64_t i = 0; i < P_; ++i) step(row);  // the padded past: copies of s_0
-  step(row);
+  check_nan(row);  // the strong guarantee for NaN errors: nothing has changed yet
+  try {
+    if (n_real_ == 0)
+      for (int64_t i = 0; i < P_; ++i) step(row);  // the padded past: copies of s_0
+    step(row);
+  } catch (...) {
+    broken_ = true;  // a half-done step: refuse to go on from it
+    throw;
+  }
   ++n_real_;
   const int32_t root = prog_->root();
   const int64_t pos = anchor_ == Anchor::Start ? P_ : t_;
   return buf_[root].at(pos);
+}
+
+// The expression nodes are pointwise in the current sample (see range()), so their
+// values here are the ones step() computes at every position it writes.
+void OnlineMonitor::check_nan(int64_t row) {
+  const Program& prog = *prog_;
+  double* v = checked_value_.data();
+  for (int32_t k : checked_) {
+    const Node& nd = prog.nodes[k];
+    const double x = nd.lhs >= 0 ? v[nd.lhs] : 0.0, y = nd.rhs >= 0 ? v[nd.rhs] : 0.0;
+    switch (nd.op) {
+      case Op::Signal: v[k] = sample_[nd.column]; break;
+      case Op::Const: v[k] = nd.value; break;
+      case Op::Add: v[k] = x + y; break;
+      case Op::Sub: v[k] = x - y; break;
+      case Op::Mul: v[k] = x * y; break;
+      case Op::Div: v[k] = x / y; break;
+      case Op::Neg: v[k] = -x; break;
+      default: v[k] = std::abs(x);  // Abs: the last of the expression ops
+    }
+    if (std::isnan(v[k])) throw NanError(k, row);
+  }
 }
 
 void OnlineMonitor::step(int64_t row) {
@@ -302,6 +330,14 @@ void OnlineMonitor::compute_acc(int32_t k, int64_t hi) {
   const Options& opt = prog_->options;
   Acc& acc = acc_[k];
   const int64_t L = L_[k], R = R_;
+  // Positions up to min(U, R) are folded: the aggregates grow with the trace, so a
+  // window far longer than the trace costs nothing.
+  const int64_t width = std::min(U_[k], R) - L + 1;
+  if (static_cast<int64_t>(acc.best.size()) < width) {
+    acc.best.resize(width, 0.0);
+    acc.pmin.resize(width, 0.0);
+    acc.has.resize(width, 0);
+  }
   Buf& out = buf_[k];
   out.cover(L, hi);
   if (nd.op == Op::Future) {  // agg over [tau + a, tau + b] cut at R, for tau in [L, hi]

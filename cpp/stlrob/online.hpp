@@ -29,8 +29,12 @@ class OnlineMonitor {
   OnlineMonitor(std::shared_ptr<const Program> program, Anchor anchor = Anchor::Start);
   // Push one sample (program.n_columns values in column order).  Returns rho(phi, 0) on
   // the samples so far (Anchor::Start).  `row` only labels errors (NanError.index).
+  // A NaN error (checked on the sample before any state changes) leaves the monitor as
+  // it was: the strong guarantee.  Any other failure (out of memory) leaves it unusable:
+  // every push then throws std::logic_error until reset().
   double push(const double* sample, int64_t row = -1);
   void reset();
+  bool broken() const { return broken_; }
   int64_t steps() const { return n_real_; }
   // Doubles held in node buffers and accumulators (for memory-bound tests).
   int64_t memory() const;
@@ -61,6 +65,7 @@ class OnlineMonitor {
     int64_t consumed = -1;  // last settled child position folded in
   };
 
+  void check_nan(int64_t row);  // throws NanError as step() would, changing nothing
   void step(int64_t row);
   void compute(int32_t k, int64_t lo, int64_t hi, int64_t row);
   void compute_acc(int32_t k, int64_t hi);
@@ -79,6 +84,9 @@ class OnlineMonitor {
   std::vector<double> sample_, scratch_;
   std::vector<int64_t> lo_, hi_;  // range computed at this step
   std::vector<int64_t> scratch_keep_;
+  std::vector<int32_t> checked_;  // expression nodes whose NaNs are errors, in order
+  std::vector<double> checked_value_;  // their values on the current sample (by node)
+  bool broken_ = false;
   int64_t t_ = -1, R_ = -1, n_real_ = 0, P_ = 0, E_ = 0, work_ = 0;
   MonoWedge wedge_;
 };

@@ -10,6 +10,7 @@ namespace stlrob {
 namespace {
 
 constexpr double kInfD = std::numeric_limits<double>::infinity();
+constexpr int64_t kMaxBulkHorizon = 256;
 
 // Roles: the top of the formula (evaluated at position 0 for every cut t) and the bulk
 // below its temporal operators (finite horizon, evaluated at every position).
@@ -44,7 +45,9 @@ Shape classify(const Program& prog) {
       }
     }
     if (s.bulk[k]) {
-      if (prog.horizon[k] >= kUnbounded) s.ok = false;  // an unbounded operator inside
+      // An unbounded operator inside, or one whose W arrays (horizon x chunk values)
+      // would cost more than the online monitor's recomputation.
+      if (prog.horizon[k] > kMaxBulkHorizon) s.ok = false;
       for (int32_t c : {nd.lhs, nd.rhs})
         if (c >= 0) s.bulk[c] = 1;
     }

@@ -13,8 +13,6 @@
 
 namespace stlrob {
 
-struct Trace;
-
 // Evaluates every node on rows [lo, hi) of the trace (as if it were the whole trace) and
 // returns node k's values, indexed from lo.
 using SliceEvaluator = std::function<std::vector<const double*>(int64_t lo, int64_t hi)>;

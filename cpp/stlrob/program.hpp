@@ -64,6 +64,10 @@ inline bool is_binary(Op op) {
 }
 
 constexpr int64_t kUnbounded = std::numeric_limits<int64_t>::max() / 4;
+// The largest finite interval bound (the parser's too), far below kUnbounded.
+constexpr int64_t kMaxBound = int64_t{1} << 40;
+// The most samples of padding (boundary == Pad) a program may need at the two ends together.
+constexpr int64_t kMaxPadding = int64_t{1} << 22;
 
 struct Program {
   std::vector<Node> nodes;  // topologically ordered, root last
@@ -113,7 +117,9 @@ inline void Program::analyze() {
         if (is_binary(nd.op)) check_child(nd.rhs);
     }
     if (nd.op == Op::Future || nd.op == Op::Past) {
-      if (nd.lo < 0 || (nd.hi != kInf && nd.hi < nd.lo)) throw std::invalid_argument("bad window interval");
+      if (nd.lo < 0 || nd.lo > kMaxBound || (nd.hi != kInf && (nd.hi < nd.lo || nd.hi > kMaxBound)))
+        throw std::invalid_argument("bad window interval [" + std::to_string(nd.lo) + ", " + std::to_string(nd.hi) +
+                                    "] (bounds are 0..2^40, hi -1 for inf)");
     }
     const int64_t hl = nd.lhs >= 0 ? horizon[nd.lhs] : 0;
     const int64_t hr = nd.rhs >= 0 ? horizon[nd.rhs] : 0;
@@ -162,8 +168,12 @@ inline void Program::analyze() {
     }
     if (!has_past) pad_front = 0;
     if (!has_future) pad_back = 0;
-    if (pad_front >= kUnbounded || pad_back >= kUnbounded)
-      throw std::invalid_argument("padding overflow");
+    // Every node's buffer holds the padding: refuse what would not fit in memory.
+    if (pad_front > kMaxPadding - pad_back)
+      throw std::invalid_argument(
+          "with boundary='pad' this formula needs " + std::to_string(sat_add(pad_front, pad_back)) +
+          " samples of padding (past windows nested in future ones, or the reverse, each add their bound); "
+          "the limit is " + std::to_string(kMaxPadding) + ": use smaller bounds or boundary='clip'");
   }
 }
 

@@ -1,5 +1,6 @@
 """Type stub of stlrob's private extension module (cpp/bindings)."""
 
+import enum
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
@@ -12,20 +13,33 @@ class NanError(ValueError):
 
 NodeTuple = Tuple[int, int, int, int, float, int, int, int]
 
+class What(enum.Enum):
+    """What Monitor.run and Monitor.batch compute."""
+
+    SIGNAL = 0  # rho(phi, t) for every t
+    SUFFIX = 1  # rho(s_t..s_{T-1}, 0, phi) for every t
+    PREFIX = 2  # rho(s_0..s_t, 0, phi) for every t
+    ROBUSTNESS = 3  # rho(phi, 0) of each episode (batch only)
+
 class Monitor:
     def __init__(self, nodes: Sequence[NodeTuple], n_columns: int, boundary: int, strict_until: bool,
                  rho_max: float, check_nan: bool = True) -> None:
         """check_nan=False: no NaN errors; NaN signal values and NaN arithmetic results are read as 0."""
-    def run(self, what: int, rows: npt.NDArray[np.float64], chunked: bool = True) -> npt.NDArray[np.float64]:
-        """what: 0 signal, 1 suffix, 2 prefix; rows: (T, n_columns); chunked=False: whole-trace only."""
-    def batch(self, what: int, rows: npt.NDArray[np.float64], lengths: List[int],
+    def run(self, what: What, rows: npt.NDArray[np.float64], chunked: bool = True) -> npt.NDArray[np.float64]:
+        """rows: (T, n_columns); chunked=False: whole-trace only.  ROBUSTNESS raises ValueError."""
+    def batch(self, what: What, rows: npt.NDArray[np.float64], lengths: List[int],
               threads: int) -> npt.NDArray[np.float64]:
-        """what: 0 signal, 1 suffix, 2 prefix (one value per row), -1 robustness (one per episode)."""
+        """One value per row (SIGNAL, SUFFIX, PREFIX) or per episode (ROBUSTNESS).
+
+        Lengths are validated with overflow-safe sums; a worker thread that cannot start
+        raises RuntimeError after the started ones are joined."""
     def analysis(self) -> Dict[str, object]: ...
 
 class Online:
     def __init__(self, monitor: Monitor) -> None: ...
-    def push(self, sample: npt.NDArray[np.float64]) -> float: ...
+    def push(self, sample: npt.NDArray[np.float64]) -> float:
+        """NanError leaves the monitor unchanged; after any other error push raises
+        RuntimeError until reset()."""
     def reset(self) -> None: ...
     @property
     def steps(self) -> int: ...

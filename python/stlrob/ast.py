@@ -4,18 +4,166 @@ Two layers: arithmetic expressions over named signals (`Num`, `Var`, `Neg`, `Abs
 `BinOp`) and formulas (`Const`, `Compare`, the Boolean connectives and the temporal
 operators).  Nodes are immutable and hashable, compare by value, and `str(node)`
 prints canonical text that `stlrob.parse` reads back to an equal tree.
+
+Equality, hashing, `str` and `repr` walk the tree with an explicit stack, never by
+recursion, so a chain of thousands of `->` or `&` (as deep as the parser accepts) is an
+ordinary formula.
 """
 
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass
-from typing import Iterator, Optional, Tuple
+from typing import Iterator, List, Optional, Tuple
+
+# ----------------------------------------------------------------------------- nodes
+
+
+class _Node:
+    """Value semantics for the frozen dataclasses below, without recursion."""
+
+    def __eq__(self, other):
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return _equal(self, other)
+
+    def __hash__(self) -> int:
+        return _hash(self)
+
+    def __repr__(self) -> str:
+        return _render(self, _repr_pieces)
+
+    def __str__(self) -> str:
+        return _render(self, _text_pieces)
+
+
+_FIELDS: dict = {}
+
+
+def _field_names(node) -> Tuple[str, ...]:
+    names = _FIELDS.get(node.__class__)
+    if names is None:
+        names = _FIELDS[node.__class__] = tuple(f.name for f in dataclasses.fields(node))
+    return names
+
+
+def _fields(node) -> tuple:
+    return tuple(getattr(node, name) for name in _field_names(node))
+
+
+def _equal(a: _Node, b: _Node) -> bool:
+    stack = [(a, b)]
+    while stack:
+        x, y = stack.pop()
+        if x is y:
+            continue
+        if x.__class__ is not y.__class__:
+            return False
+        for u, v in zip(_fields(x), _fields(y)):
+            if isinstance(u, _Node):
+                stack.append((u, v))
+            elif u != v:
+                return False
+    return True
+
+
+def subnodes(node: _Node) -> Tuple[_Node, ...]:
+    """The node's direct sub-nodes (formulas and expressions), left to right."""
+    return tuple(c for c in _fields(node) if isinstance(c, _Node))
+
+
+def postorder(root: _Node, skip=lambda node: False, first=None) -> List[_Node]:
+    """The distinct nodes under root (by identity), children first; `skip`ped nodes and
+    what is below them are left out.  Siblings go left to right, or by decreasing
+    `first(child)` when given."""
+    order: List[_Node] = []
+    done: set = set()
+    stack = [(root, False)]
+    while stack:
+        node, expanded = stack.pop()
+        if id(node) in done:
+            continue
+        if expanded:
+            done.add(id(node))
+            order.append(node)
+        elif not skip(node):
+            stack.append((node, True))
+            kids = subnodes(node)
+            if first is not None:
+                kids = sorted(kids, key=first, reverse=True)
+            stack.extend((c, False) for c in reversed(kids))
+    return order
+
+
+def fold(root: _Node, combine, heavy_first: bool = False):
+    """combine(node, values of its sub-nodes) for every distinct node, children first,
+    without recursion; returns the root's value.  A value is dropped once its last
+    parent has used it, and with heavy_first the sibling that needs more live values
+    goes first (Sethi and Ullman, 1970), so a fold over arrays holds O(log n) of them
+    whatever the shape of the tree."""
+    nodes = postorder(root)
+    uses: dict = {}
+    for node in nodes:
+        for c in subnodes(node):
+            uses[id(c)] = uses.get(id(c), 0) + 1
+    if heavy_first:
+        need: dict = {}
+        for node in nodes:
+            kids = sorted((need[id(c)] for c in subnodes(node)), reverse=True)
+            need[id(node)] = max([1] + [n + i for i, n in enumerate(kids)])
+        nodes = postorder(root, first=lambda c: need[id(c)])
+    value: dict = {}
+    for node in nodes:
+        kids = subnodes(node)
+        value[id(node)] = combine(node, [value[id(c)] for c in kids])
+        for c in kids:
+            uses[id(c)] -= 1
+            if uses[id(c)] == 0:
+                del value[id(c)]
+    return value[id(root)]
+
+
+def _hash(root: _Node) -> int:
+    cached = root.__dict__.get("_hash")
+    if cached is not None:
+        return cached
+    for node in postorder(root, skip=lambda n: "_hash" in n.__dict__):
+        parts = (f.__dict__["_hash"] if isinstance(f, _Node) else f for f in _fields(node))
+        object.__setattr__(node, "_hash", hash((node.__class__.__name__, *parts)))
+    return root.__dict__["_hash"]
+
+
+def _render(root: _Node, pieces) -> str:
+    """Text from `pieces(node)`: a list of strings and child nodes, expanded in order."""
+    out: List[str] = []
+    stack: list = [root]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            out.append(item)
+        else:
+            stack.extend(reversed(pieces(item)))
+    return "".join(out)
+
+
+def _repr_pieces(node: _Node) -> list:
+    parts: list = [f"{node.__class__.__name__}("]
+    for i, (name, value) in enumerate(zip(_field_names(node), _fields(node))):
+        parts.append(f"{', ' if i else ''}{name}=")
+        parts.append(value if isinstance(value, _Node) else repr(value))
+    parts.append(")")
+    return parts
+
+
+def _text_pieces(node: _Node) -> list:
+    return _expr_pieces(node) if isinstance(node, Expr) else _formula_pieces(node)
+
 
 # ----------------------------------------------------------------------------- expressions
 
 
-class Expr:
+class Expr(_Node):
     """An arithmetic expression over named signals."""
 
     prec = 4  # binding strength when printed: 1 (+ -), 2 (* /), 3 (unary -), 4 (atoms)
@@ -23,11 +171,8 @@ class Expr:
     def children(self) -> Tuple["Expr", ...]:
         return ()
 
-    def __str__(self) -> str:
-        return _expr_text(self)
 
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Num(Expr):
     value: float
 
@@ -37,12 +182,12 @@ class Num(Expr):
             raise ValueError(msg)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Var(Expr):
     name: str
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Neg(Expr):
     arg: Expr
     prec = 3
@@ -51,7 +196,7 @@ class Neg(Expr):
         return (self.arg,)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Abs(Expr):
     arg: Expr
 
@@ -59,7 +204,7 @@ class Abs(Expr):
         return (self.arg,)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class BinOp(Expr):
     op: str  # one of + - * /
     left: Expr
@@ -82,29 +227,29 @@ def _num_text(v: float) -> str:
     return str(int(v)) if v.is_integer() and abs(v) < 1e16 else repr(v)
 
 
-def _expr_text(e: Expr) -> str:
+def _expr_pieces(e: Expr) -> list:
     if isinstance(e, Num):
-        return _num_text(e.value)
+        return [_num_text(e.value)]
     if isinstance(e, Var):
-        return e.name
+        return [e.name]
     if isinstance(e, Abs):
-        return f"abs({_expr_text(e.arg)})"
+        return ["abs(", e.arg, ")"]
     if isinstance(e, Neg):
-        return "-" + _wrap_expr(e.arg, 3)
+        return ["-", *_wrap_expr(e.arg, 3)]
     if isinstance(e, BinOp):
         # Left-associative: the right operand needs strictly tighter binding.
-        return f"{_wrap_expr(e.left, e.prec)} {e.op} {_wrap_expr(e.right, e.prec + 1)}"
+        return [*_wrap_expr(e.left, e.prec), f" {e.op} ", *_wrap_expr(e.right, e.prec + 1)]
     msg = f"not an expression: {e!r}"
     raise TypeError(msg)
 
 
-def _wrap_expr(e: Expr, need: int) -> str:
-    text = _expr_text(e)
+def _wrap_expr(e: Expr, need: int) -> list:
     # A negative literal printed after an operator stays unambiguous ("x - -1"), but a
     # negative literal as the operand of unary minus must not merge into "--1".
-    if e.prec < need or (need == 3 and text.startswith("-")):
-        return f"({text})"
-    return text
+    starts_with_minus = isinstance(e, Neg) or (isinstance(e, Num) and _num_text(e.value).startswith("-"))
+    if e.prec < need or (need == 3 and starts_with_minus):
+        return ["(", e, ")"]
+    return [e]
 
 
 # ----------------------------------------------------------------------------- formulas
@@ -142,7 +287,7 @@ class Interval:
 UNBOUNDED = Interval()
 
 
-class Formula:
+class Formula(_Node):
     """An STL formula.  Combine with `&`, `|`, `~` and `>>` (implies)."""
 
     prec = 7  # 1 <->, 2 ->, 3 |, 4 &, 5 U S, 6 unary, 7 atoms
@@ -152,9 +297,11 @@ class Formula:
 
     def walk(self) -> Iterator["Formula"]:
         """All sub-formulas, parents before children, left to right."""
-        yield self
-        for c in self.children():
-            yield from c.walk()
+        stack = [self]
+        while stack:
+            f = stack.pop()
+            yield f
+            stack.extend(reversed(f.children()))
 
     def signals(self) -> Tuple[str, ...]:
         """Signal names in order of first appearance (left to right)."""
@@ -165,9 +312,6 @@ class Formula:
                     for name in _expr_vars(e):
                         seen.setdefault(name, None)
         return tuple(seen)
-
-    def __str__(self) -> str:
-        return _formula_text(self)
 
     def __and__(self, other: "Formula") -> "Formula":
         return And(self, other)
@@ -183,18 +327,20 @@ class Formula:
 
 
 def _expr_vars(e: Expr) -> Iterator[str]:
-    if isinstance(e, Var):
-        yield e.name
-    for c in e.children():
-        yield from _expr_vars(c)
+    stack = [e]
+    while stack:
+        e = stack.pop()
+        if isinstance(e, Var):
+            yield e.name
+        stack.extend(reversed(e.children()))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Const(Formula):
     value: bool
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Compare(Formula):
     """`left op right`; robustness right - left for < and <=, left - right for > and >=."""
 
@@ -208,7 +354,7 @@ class Compare(Formula):
             raise ValueError(msg)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Not(Formula):
     arg: Formula
     prec = 6
@@ -217,7 +363,7 @@ class Not(Formula):
         return (self.arg,)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class _Binary(Formula):
     left: Formula
     right: Formula
@@ -226,27 +372,27 @@ class _Binary(Formula):
         return (self.left, self.right)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class And(_Binary):
     prec = 4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Or(_Binary):
     prec = 3
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Implies(_Binary):
     prec = 2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Iff(_Binary):
     prec = 1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class _UnaryTemporal(Formula):
     arg: Formula
     interval: Interval = UNBOUNDED
@@ -256,27 +402,27 @@ class _UnaryTemporal(Formula):
         return (self.arg,)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Always(_UnaryTemporal):
     """G[a,b] phi: min of phi over [t+a, t+b]."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Eventually(_UnaryTemporal):
     """F[a,b] phi: max of phi over [t+a, t+b]."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Historically(_UnaryTemporal):
     """H[a,b] phi: min of phi over [t-b, t-a]."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Once(_UnaryTemporal):
     """O[a,b] phi: max of phi over [t-b, t-a]."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Until(_Binary):
     """left U[a,b] right."""
 
@@ -284,7 +430,7 @@ class Until(_Binary):
     prec = 5
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)
 class Since(_Binary):
     """left S[a,b] right (past mirror of until)."""
 
@@ -297,34 +443,31 @@ _LETTER = {Always: "G", Eventually: "F", Historically: "H", Once: "O"}
 _RIGHT_ASSOC = (Implies, Until, Since)
 
 
-def _formula_text(f: Formula) -> str:
+def _formula_pieces(f: Formula) -> list:
     if isinstance(f, Const):
-        return "true" if f.value else "false"
+        return ["true" if f.value else "false"]
     if isinstance(f, Compare):
-        return f"{_expr_text(f.left)} {f.op} {_expr_text(f.right)}"
+        return [f.left, f" {f.op} ", f.right]
     if isinstance(f, Not):
-        return _unary_text("!", f.arg)
+        return _unary_pieces("!", f.arg)
     if isinstance(f, _UnaryTemporal):
-        return _unary_text(_LETTER[type(f)] + str(f.interval), f.arg)
+        return _unary_pieces(_LETTER[type(f)] + str(f.interval), f.arg)
     if isinstance(f, _Binary):
         right_assoc = isinstance(f, _RIGHT_ASSOC)
-        left = _wrap(f.left, f.prec + (1 if right_assoc else 0))
-        right = _wrap(f.right, f.prec + (0 if right_assoc else 1))
         op = _SYMBOL[type(f)] + (str(f.interval) if isinstance(f, (Until, Since)) else "")
-        return f"{left} {op} {right}"
+        return [*_wrap(f.left, f.prec + (1 if right_assoc else 0)), f" {op} ",
+                *_wrap(f.right, f.prec + (0 if right_assoc else 1))]
     msg = f"not a formula: {f!r}"
     raise TypeError(msg)
 
 
-def _unary_text(prefix: str, arg: Formula) -> str:
+def _unary_pieces(prefix: str, arg: Formula) -> list:
     """A unary operator and its operand, parenthesized unless it is unary or constant."""
     if isinstance(arg, (Const, Not, _UnaryTemporal)):
-        inner = _formula_text(arg)
         # Keep letters apart: "G F(x)" must not print as the signal name "GF".
-        return f"{prefix} {inner}" if inner[0].isalnum() else prefix + inner
-    return f"{prefix}({_formula_text(arg)})"
+        return [prefix if isinstance(arg, Not) else prefix + " ", arg]
+    return [prefix + "(", arg, ")"]
 
 
-def _wrap(f: Formula, need: int) -> str:
-    text = _formula_text(f)
-    return f"({text})" if f.prec < need else text
+def _wrap(f: Formula, need: int) -> list:
+    return ["(", f, ")"] if f.prec < need else [f]

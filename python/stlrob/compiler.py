@@ -29,18 +29,18 @@ NodeTuple = Tuple[int, int, int, int, float, int, int, int]
 @dataclass(frozen=True)
 class Lowered:
     nodes: List[NodeTuple]  # (op, lhs, rhs, column, value, agg, lo, hi), root last
-    labels: List[str]  # what each node computes, for error messages
+    labels: List[tuple]  # what each node computes, for error messages: see describe()
 
 
 class _Builder:
     def __init__(self, columns: Dict[str, int], rho_max: float, strict: bool):
         self.columns, self.rho_max, self.strict = columns, rho_max, strict
         self.nodes: List[NodeTuple] = []
-        self.labels: List[str] = []
+        self.labels: List[tuple] = []
         self.predicates: List[int] = []
         self._index: Dict[tuple, int] = {}
 
-    def add(self, op, lhs=-1, rhs=-1, column=-1, value=0.0, agg=AGG_MIN, lo=0, hi=INF, label="") -> int:
+    def add(self, op, lhs=-1, rhs=-1, column=-1, value=0.0, agg=AGG_MIN, lo=0, hi=INF, label=()) -> int:
         key = (op, lhs, rhs, column, repr(float(value)), agg, lo, hi)
         if key not in self._index:
             self._index[key] = len(self.nodes)
@@ -48,17 +48,30 @@ class _Builder:
             self.labels.append(label)
         return self._index[key]
 
-    def expr(self, e: ast.Expr) -> int:
+    def lower(self, root) -> int:
+        """The node index of a formula.  Children come first, the heavier sibling first,
+        so the engine's buffers (reused once consumed) stay few for any tree shape."""
+        return ast.fold(root, self._node, heavy_first=True)
+
+    def _node(self, f, values) -> int:
+        """Lower one node; `values` are the indices of its sub-nodes, already lowered."""
+        index = dict(zip(map(id, ast.subnodes(f)), values))
+        get = lambda child: index[id(child)]  # noqa: E731
+        if isinstance(f, ast.Expr):
+            return self.expr(f, get)
+        return self.formula(f, get)
+
+    def expr(self, e: ast.Expr, get) -> int:
         if isinstance(e, ast.Num):
-            return self.add(CONST, value=e.value, label=str(e))
+            return self.add(CONST, value=e.value)
         if isinstance(e, ast.Var):
-            return self.add(SIGNAL, column=self.columns[e.name], label=f"signal {e.name!r}")
+            return self.add(SIGNAL, column=self.columns[e.name], label=("signal", e.name))
         if isinstance(e, ast.Neg):
-            return self.add(NEG, self.expr(e.arg), label=str(e))
+            return self.add(NEG, get(e.arg))
         if isinstance(e, ast.Abs):
-            return self.add(ABS, self.expr(e.arg), label=str(e))
+            return self.add(ABS, get(e.arg))
         if isinstance(e, ast.BinOp):
-            return self.add(_ARITH[e.op], self.expr(e.left), self.expr(e.right), label=f"expression {str(e)!r}")
+            return self.add(_ARITH[e.op], get(e.left), get(e.right), label=("expression", e))
         msg = f"not an expression: {e!r}"
         raise TypeError(msg)
 
@@ -73,19 +86,19 @@ class _Builder:
             empty = self.rho_max if agg == AGG_MIN else -self.rho_max
         return self.add(op, child, value=empty, agg=agg, lo=lo, hi=INF if hi is None else hi)
 
-    def formula(self, f: ast.Formula) -> int:
+    def formula(self, f: ast.Formula, get) -> int:
         if isinstance(f, ast.Const):
             return self.add(CONST, value=self.rho_max if f.value else -self.rho_max)
         if isinstance(f, ast.Compare):
-            left, right = self.expr(f.left), self.expr(f.right)
+            left, right = get(f.left), get(f.right)
             a, b = (right, left) if f.op in ("<", "<=") else (left, right)
-            k = self.add(SUB, a, b, label=f"predicate {str(f)!r}")
+            k = self.add(SUB, a, b, label=("predicate", f))
             self.predicates.append(k)
             return k
         if isinstance(f, ast.Not):
-            return self.neg(self.formula(f.arg))
+            return self.neg(get(f.arg))
         if isinstance(f, (ast.And, ast.Or, ast.Implies, ast.Iff)):
-            left, right = self.formula(f.left), self.formula(f.right)
+            left, right = get(f.left), get(f.right)
             if isinstance(f, ast.And):
                 return self.add(MIN, left, right)
             if isinstance(f, ast.Or):
@@ -97,14 +110,13 @@ class _Builder:
         if isinstance(f, ast._UnaryTemporal):
             op = FUTURE if isinstance(f, (ast.Always, ast.Eventually)) else PAST
             agg = AGG_MIN if isinstance(f, (ast.Always, ast.Historically)) else AGG_MAX
-            return self.window(op, agg, self.formula(f.arg), f.interval.lo, f.interval.hi)
+            return self.window(op, agg, get(f.arg), f.interval.lo, f.interval.hi)
         if isinstance(f, (ast.Until, ast.Since)):
-            return self.until(f)
+            return self.until(f, get(f.left), get(f.right))
         msg = f"not a formula: {f!r}"
         raise TypeError(msg)
 
-    def until(self, f) -> int:
-        p, q = self.formula(f.left), self.formula(f.right)
+    def until(self, f, p: int, q: int) -> int:
         a, b = f.interval.lo, f.interval.hi
         future = isinstance(f, ast.Until)
         same, other = (FUTURE, PAST) if future else (PAST, FUTURE)
@@ -135,9 +147,21 @@ class _Builder:
         return self.window(same, AGG_MAX, self.add(MIN, guard, core), a, a)
 
 
+def describe(label: tuple, limit: int = 200) -> str:
+    """A node's label as text for an error message ("signal 'x'", "predicate 'x < 1'");
+    made only when needed, since a deep formula's texts add up to its size squared."""
+    if not label:
+        return "a predicate"
+    kind, what = label
+    text = what if isinstance(what, str) else str(what)
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return f"{kind} {text!r}"
+
+
 def lower(formula: ast.Formula, columns: Sequence[str], rho_max: float, strict: bool = False) -> Lowered:
     builder = _Builder({name: i for i, name in enumerate(columns)}, rho_max, strict)
-    root = builder.formula(formula)
+    root = builder.lower(formula)
     # Keep the nodes the root uses, in order (children before parents, root last), and
     # every predicate: a NaN in any of them is an error even where it cannot matter.
     used = {root, *builder.predicates}

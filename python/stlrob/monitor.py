@@ -10,7 +10,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import ast, taint
-from .compiler import lower
+from .compiler import describe, lower
 from .parser import parse
 
 try:
@@ -23,7 +23,7 @@ except ImportError as err:  # pragma: no cover - only without a build
     raise ImportError(msg) from err
 
 Trajectory = Union[np.ndarray, Mapping, Sequence]
-_SIGNAL, _SUFFIX, _PREFIX, _ROBUSTNESS = 0, 1, 2, -1
+_SIGNAL, _SUFFIX, _PREFIX, _ROBUSTNESS = _core.What.SIGNAL, _core.What.SUFFIX, _core.What.PREFIX, _core.What.ROBUSTNESS
 _BOUNDARIES = ("clip", "pad")
 _UNTILS = ("nonstrict", "strict")
 _NANS = ("error", "propagate")
@@ -132,7 +132,7 @@ class Monitor:
     def robustness_batch(self, trajs, lengths=None, threads: Optional[int] = None) -> np.ndarray:
         """rho(phi, 0) of each trajectory: shape (number of trajectories,)."""
         rows, lengths, _ = self._batch_rows(trajs, lengths)
-        out = self._call(self._core.batch, _ROBUSTNESS, rows, lengths, _threads(threads), offsets=lengths)
+        out = self._call(self._core.batch, _ROBUSTNESS, rows, lengths, _threads(threads, len(lengths)), offsets=lengths)
         if self._taint is not None:
             self._mask_batch(out, _ROBUSTNESS, rows, lengths, threads)
         return out
@@ -153,7 +153,7 @@ class Monitor:
 
     def _batch(self, what, trajs, lengths, threads):
         rows, lengths, as_list = self._batch_rows(trajs, lengths)
-        out = self._call(self._core.batch, what, rows, lengths, _threads(threads), offsets=lengths)
+        out = self._call(self._core.batch, what, rows, lengths, _threads(threads, len(lengths)), offsets=lengths)
         if self._taint is not None:
             self._mask_batch(out, what, rows, lengths, threads)
         if as_list:
@@ -163,7 +163,7 @@ class Monitor:
     def _mask_batch(self, out, what, rows, lengths, threads):
         masks = self._masks(rows)
         if masks.any():
-            out[self._taint._core.batch(what, masks, lengths, _threads(threads)) > 0] = math.nan
+            out[self._taint._core.batch(what, masks, lengths, _threads(threads, len(lengths))) > 0] = math.nan
 
     def _batch_rows(self, trajs, lengths):
         if lengths is None:
@@ -176,18 +176,13 @@ class Monitor:
                 raise ValueError(msg)
             lengths = [len(p) for p in parts]
             return np.ascontiguousarray(np.concatenate(parts, axis=0)), lengths, True
-        lengths = np.asarray(lengths)
-        if lengths.ndim != 1 or not np.issubdtype(lengths.dtype, np.integer):
-            msg = f"lengths must be a 1-D sequence of integers, got {lengths.dtype} with shape {lengths.shape}"
-            raise TypeError(msg)
-        if (lengths <= 0).any():
-            msg = f"episode lengths must be positive; got {int(lengths.min())} at episode {int(np.argmin(lengths))}"
-            raise ValueError(msg)
+        lengths = _lengths(lengths)
         rows = self.rows(trajs)
-        if int(lengths.sum()) != len(rows):
-            msg = f"lengths sum to {int(lengths.sum())} but the batch has {len(rows)} rows"
+        total = sum(lengths)  # Python integers: no wrap-around
+        if total != len(rows):
+            msg = f"lengths sum to {total} but the batch has {len(rows)} rows"
             raise ValueError(msg)
-        return rows, [int(n) for n in lengths], False
+        return rows, lengths, False
 
     def _call(self, fn, *args, offsets=None):
         try:
@@ -199,7 +194,7 @@ class Monitor:
                 starts = np.cumsum([0] + list(offsets))
                 episode = int(np.searchsorted(starts, index, side="right") - 1)
                 where = f"at index {index - starts[episode]} of trajectory {episode} (row {index})"
-            msg = f"NaN in {self._labels[node] or 'a predicate'} {where}"
+            msg = f"NaN in {describe(self._labels[node])} {where}"
             raise ValueError(msg) from None
 
 
@@ -224,7 +219,7 @@ class OnlineMonitor:
             return self._push(sample)
         except _core.NanError as err:
             _, node, index = err.args
-            msg = f"NaN in {self.monitor._labels[node] or 'a predicate'} at step {index}"
+            msg = f"NaN in {describe(self.monitor._labels[node])} at step {index}"
             raise ValueError(msg) from None
 
     def reset(self) -> None:
@@ -283,13 +278,35 @@ class _PropagatingOnlineMonitor(OnlineMonitor):
 
 
 # ---------------------------------------------------------------------- input normalization
-def _threads(threads: Optional[int]) -> int:
+def _threads(threads: Optional[int], episodes: int) -> int:
+    """Worker threads: at most one per episode."""
     if threads is None:
-        return max(1, os.cpu_count() or 1)
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        threads = max(1, os.cpu_count() or 1)
+    elif isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         msg = f"threads must be a positive integer, got {threads!r}"
         raise ValueError(msg)
-    return threads
+    return max(1, min(threads, episodes))
+
+
+def _lengths(lengths) -> List[int]:
+    """Episode lengths as Python integers (exact, whatever their dtype), all positive."""
+    if np.ma.isMaskedArray(lengths) and np.ma.is_masked(lengths):
+        msg = "lengths must not be a masked array with masked entries"
+        raise ValueError(msg)
+    a = np.asarray(lengths)
+    if a.ndim != 1 or not (np.issubdtype(a.dtype, np.integer) or a.dtype == object or a.size == 0):
+        msg = f"lengths must be a 1-D sequence of integers, got {a.dtype} with shape {a.shape}"
+        raise TypeError(msg)
+    out = []
+    for e, n in enumerate(a.tolist()):
+        if isinstance(n, bool) or not isinstance(n, int):
+            msg = f"lengths must be integers; episode {e} has {n!r}"
+            raise TypeError(msg)
+        if n <= 0:
+            msg = f"episode lengths must be positive; got {n} at episode {e}"
+            raise ValueError(msg)
+        out.append(n)
+    return out
 
 
 def _numeric(a: np.ndarray, what: str) -> np.ndarray:

@@ -1,12 +1,16 @@
-"""Parse STL text (grammar/stl.lark) into the frozen-dataclass AST of `stlrob.ast`."""
+"""Parse STL text (the grammar stl.lark in this package) into the frozen-dataclass AST of `stlrob.ast`.
+
+The tree is built without recursion (lark's non-recursive transformer and the AST's
+explicit stacks), so the nesting depth is bounded only by MAX_FORMULA_CHARS.
+"""
 
 from __future__ import annotations
 
 import functools
+import importlib.resources
 import re
-from pathlib import Path
 
-from lark import Lark, Token, Transformer, v_args
+from lark import Lark, Token, Transformer_NonRecursive, v_args
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken, VisitError
 
 from . import ast
@@ -29,24 +33,20 @@ class STLSyntaxError(ValueError):
         super().__init__(msg)
 
 
-def _grammar_path() -> Path:
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "stl.lark", here.parent.parent / "grammar" / "stl.lark"):
-        if candidate.is_file():
-            return candidate
-    msg = f"stl.lark not found next to {here} nor in the source tree's grammar/ folder"
-    raise FileNotFoundError(msg)
+def grammar_text() -> str:
+    """The grammar, stl.lark, shipped inside the package."""
+    return importlib.resources.files(__package__).joinpath("stl.lark").read_text(encoding="utf-8")
 
 
 @functools.lru_cache(maxsize=1)
 def _lark() -> Lark:
-    return Lark(_grammar_path().read_text(), parser="lalr", lexer="basic", propagate_positions=False)
+    return Lark(grammar_text(), parser="lalr", lexer="basic", propagate_positions=False)
 
 
 _CMP_FLIP = {"<": ">", "<=": ">=", ">": "<", ">=": "<="}
 
 
-class _ToAst(Transformer):
+class _ToAst(Transformer_NonRecursive):
     """Lark tree -> stlrob.ast.  Validation errors raise STLSyntaxError with a position."""
 
     def __init__(self, text: str):
@@ -294,9 +294,6 @@ def parse(text: str) -> ast.Formula:
         if isinstance(err.orig_exc, STLSyntaxError):
             raise err.orig_exc from None
         raise
-    except RecursionError:
-        msg = "formula is nested too deeply"
-        raise ValueError(msg) from None
 
 
 def _end_position(text: str) -> tuple:

@@ -39,15 +39,10 @@ _TRUE = A.Const(True)
 _FALSE = A.Const(False)
 
 
-def _key(e) -> tuple:
-    """A structural key that tells 0.0 from -0.0 (the dataclasses compare them equal)."""
-    if isinstance(e, A.Num):
-        return ("num", repr(e.value))
-    if isinstance(e, A.Var):
-        return ("var", e.name)
-    if isinstance(e, A.Compare):
-        return ("cmp", e.op, _key(e.left), _key(e.right))
-    return (type(e).__name__, getattr(e, "op", None), *(_key(c) for c in e.children()))
+def _key(e) -> str:
+    """A structural key that tells 0.0 from -0.0 (the dataclasses compare them equal):
+    the repr, which spells every float exactly (and is built without recursion)."""
+    return repr(e)
 
 
 def _or(a: A.Formula, b: A.Formula) -> A.Formula:
@@ -73,20 +68,26 @@ class _Taint:
         return A.Compare(">", A.Var(f"{PREFIX}{self._index[key]}"), A.Num(0.0))
 
     def __call__(self, f: A.Formula) -> A.Formula:
+        return A.fold(f, self.node)
+
+    def node(self, f, values) -> A.Formula:
+        """The taint formula of `f` from those of its sub-formulas (`values`, in order)."""
+        if isinstance(f, A.Expr):
+            return None  # inside a predicate: read by predicate() as a whole
         if isinstance(f, A.Const):
             return _FALSE
         if isinstance(f, A.Compare):
             return self.predicate(f)
         if isinstance(f, A.Not):
-            return self(f.arg)
+            return values[0]
         if isinstance(f, (A.And, A.Or, A.Implies, A.Iff)):
-            return _or(self(f.left), self(f.right))
+            return _or(values[0], values[1])
         if isinstance(f, (A.Always, A.Eventually)):
-            return self.window(A.Eventually, self(f.arg), f.interval)
+            return self.window(A.Eventually, values[0], f.interval)
         if isinstance(f, (A.Historically, A.Once)):
-            return self.window(A.Once, self(f.arg), f.interval)
+            return self.window(A.Once, values[0], f.interval)
         if isinstance(f, (A.Until, A.Since)):
-            return self.until(f)
+            return self.until(f, values[0], values[1])
         msg = f"not a formula: {f!r}"
         raise TypeError(msg)
 
@@ -94,10 +95,9 @@ class _Taint:
     def window(op, arg: A.Formula, interval: A.Interval) -> A.Formula:
         return _FALSE if arg == _FALSE else op(arg, interval)
 
-    def until(self, f) -> A.Formula:
+    def until(self, f, tp: A.Formula, tq: A.Formula) -> A.Formula:
         window = A.Eventually if isinstance(f, A.Until) else A.Once
         a, b = f.interval.lo, f.interval.hi
-        tp, tq = self(f.left), self(f.right)
         # q is read over the window; p over the union of the terms' inner ranges.
         taint = self.window(window, tq, f.interval)
         if not self.strict:
@@ -131,25 +131,21 @@ def nan_masks(predicates: Sequence[A.Compare], columns: Sequence[str]) -> Callab
     index = {name: i for i, name in enumerate(columns)}
 
     def expr(e, rows):
-        if isinstance(e, A.Num):
-            return np.float64(e.value)
-        if isinstance(e, A.Var):
-            return rows[:, index[e.name]]
-        if isinstance(e, A.Neg):
-            return -expr(e.arg, rows)
-        if isinstance(e, A.Abs):
-            return np.abs(expr(e.arg, rows))
-        if isinstance(e, A.BinOp):
-            x, y = expr(e.left, rows), expr(e.right, rows)
-            if e.op == "+":
-                return x + y
-            if e.op == "-":
-                return x - y
-            if e.op == "*":
-                return x * y
-            return x / y
-        msg = f"not an expression: {e!r}"
-        raise TypeError(msg)
+        def node(e, args):
+            if isinstance(e, A.Num):
+                return np.float64(e.value)
+            if isinstance(e, A.Var):
+                return rows[:, index[e.name]]
+            if isinstance(e, A.Neg):
+                return -args[0]
+            if isinstance(e, A.Abs):
+                return np.abs(args[0])
+            if isinstance(e, A.BinOp):
+                return _ARRAY_OPS[e.op](args[0], args[1])
+            msg = f"not an expression: {e!r}"
+            raise TypeError(msg)
+
+        return A.fold(e, node, heavy_first=True)  # a few arrays alive, whatever the depth
 
     def masks(rows: np.ndarray) -> np.ndarray:
         out = np.zeros((rows.shape[0], len(predicates)))
@@ -160,6 +156,9 @@ def nan_masks(predicates: Sequence[A.Compare], columns: Sequence[str]) -> Callab
         return out
 
     return masks
+
+
+_ARRAY_OPS = {"+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide}
 
 
 def _div(x: float, y: float) -> float:
@@ -175,31 +174,41 @@ def nan_mask_row(predicates: Sequence[A.Compare], columns: Sequence[str]) -> Cal
     """The same for one sample (a sequence of floats in `columns` order), in plain Python
     float arithmetic (IEEE double, like the engine): for the online monitor."""
     index = {name: i for i, name in enumerate(columns)}
-
-    def compile_expr(e) -> Callable:
-        if isinstance(e, A.Num):
-            v = float(e.value)
-            return lambda s: v
-        if isinstance(e, A.Var):
-            i = index[e.name]
-            return lambda s: s[i]
-        if isinstance(e, (A.Neg, A.Abs)):
-            f = compile_expr(e.arg)
-            return (lambda s: -f(s)) if isinstance(e, A.Neg) else (lambda s: abs(f(s)))
-        if isinstance(e, A.BinOp):
-            f, g = compile_expr(e.left), compile_expr(e.right)
-            op = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": _div}[e.op]
-            return lambda s: op(f(s), g(s))
-        msg = f"not an expression: {e!r}"
-        raise TypeError(msg)
+    ops = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": _div}
 
     def compile_predicate(p: A.Compare) -> Callable:
-        f, g = compile_expr(p.left), compile_expr(p.right)
+        # Straight-line code over registers (no nested closures: any depth runs in a loop):
+        # (function, register a, register b) per node, children first.
+        code: List[Tuple[Callable, int, int]] = []
+
+        def node(e, args):
+            if isinstance(e, A.Num):
+                v = float(e.value)
+                code.append((lambda s, _a, _b, v=v: v, -1, -1))
+            elif isinstance(e, A.Var):
+                i = index[e.name]
+                code.append((lambda s, _a, _b, i=i: s[i], -1, -1))
+            elif isinstance(e, A.Neg):
+                code.append((lambda s, a, _b: -a, args[0], -1))
+            elif isinstance(e, A.Abs):
+                code.append((lambda s, a, _b: abs(a), args[0], -1))
+            elif isinstance(e, A.BinOp):
+                op = ops[e.op]
+                code.append((lambda s, a, b, op=op: op(a, b), args[0], args[1]))
+            else:
+                msg = f"not an expression: {e!r}"
+                raise TypeError(msg)
+            return len(code) - 1
+
+        left, right = A.fold(p.left, node), A.fold(p.right, node)
         if p.op in ("<", "<="):
-            f, g = g, f
+            left, right = right, left
 
         def check(s) -> float:
-            v = f(s) - g(s)
+            reg = [0.0] * len(code)
+            for k, (f, a, b) in enumerate(code):
+                reg[k] = f(s, reg[a] if a >= 0 else 0.0, reg[b] if b >= 0 else 0.0)
+            v = reg[left] - reg[right]
             return 1.0 if v != v else 0.0
 
         return check
