@@ -2,7 +2,7 @@
 
     python benchmarks/collect_speed.py [TASK ...] [--steps N] [--workers 1 2]
 
-For every task runs ``sdt.collect.collect`` on a throwaway preset of about N env
+For every task runs ``sdt.data.collect.collect`` on a throwaway preset of about N env
 steps (default 6000) into a temporary data dir, once per worker count, and prints
 steps/s of the whole call (process start-up, env construction and shard writes
 included) and per worker.  Also lists the throughput recorded in the manifests of
@@ -14,9 +14,9 @@ import json
 import sys
 import tempfile
 
-from sdt.collect import Preset, collect
-from sdt.data import data_dir
-from sdt.tasks import TASKS, get_task
+from sdt.data.collect import Preset, collect
+from sdt.data.dataset import data_dir
+from sdt.data.tasks import TASKS, get_task
 
 
 def main(argv=None):
@@ -25,7 +25,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2])
     args = p.parse_args(argv)
-    print(f"{'task':12s} {'workers':>7s} {'episodes':>8s} {'steps':>7s} {'seconds':>7s} {'steps/s':>8s} {'per worker':>10s}")
+    print(f"{'task':12s} {'workers':>7s} {'episodes':>8s} {'steps':>7s} {'seconds':>7s} {'steps/s':>8s} "
+          f"{'per worker':>10s}")
     for name in args.tasks:
         task = get_task(name)
         episodes = max(4, args.steps // task.episode_length)

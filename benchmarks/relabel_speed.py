@@ -18,9 +18,8 @@ import time
 from pathlib import Path
 
 import stlrob  # noqa: F401  (imported up front: its import time is not relabel time)
-
-from sdt.data import load_dataset, write_dataset
-from sdt.relabel import relabel
+from sdt.data.dataset import load_dataset, write_dataset
+from sdt.data.relabel import relabel
 
 
 def main(argv=None):
@@ -64,7 +63,8 @@ def main(argv=None):
             assert again.from_cache
             rob = tm["robustness_s"]
             print(f"{threads:7d} {load_s:7.2f} {tm['hash_s']:7.2f} {rob:8.2f} {1e9 * rob / ds.num_transitions:8.1f} "
-                  f"{tm['costs_and_to_go_s']:10.2f} {tm['cache_io_s']:8.2f} {other:6.2f} {total:7.2f} {100 * rob / total:12.0f}% "
+                  f"{tm['costs_and_to_go_s']:10.2f} {tm['cache_io_s']:8.2f} {other:6.2f} {total:7.2f} "
+                  f"{100 * rob / total:12.0f}% "
                   f"{cached:10.2f}s")
     print("robust. = prefix_batch + suffix_batch (both, all steps); ns/step per transition for both together")
 

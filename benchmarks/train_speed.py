@@ -18,9 +18,9 @@ import time
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
+from sdt.algos.model import DecisionTransformer, ModelConfig, sdt_loss  # noqa: E402
+from sdt.scales import SCALES  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
-
-from sdt.model import PRESETS, DecisionTransformer, ModelConfig, sdt_loss  # noqa: E402
 
 
 def batch_of(cfg: ModelConfig, B: int):
@@ -67,14 +67,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", default="cpu,paper")
     ap.add_argument("--threads", default="1,2")
-    ap.add_argument("--batch", type=int, default=None, help="default: 64 (cpu), 256 (paper; the paper uses 2048 on a GPU)")
+    ap.add_argument("--batch", type=int, default=None,
+                    help="default: 64 (cpu), 256 (paper; the paper uses 2048 on a GPU)")
     ap.add_argument("--steps", type=int, default=20)
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {os.cpu_count()} cores, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     print("| preset | params | batch | threads | ms/step | samples/s | GFLOP/step | GFLOP/s | matmul GFLOP/s | ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for preset in args.presets.split(","):
-        cfg = ModelConfig(state_dim=7, act_dim=2, max_timestep=101, **PRESETS[preset])
+        cfg = ModelConfig(state_dim=7, act_dim=2, max_timestep=101, **SCALES[preset].transformer)
         B = args.batch or (64 if preset == "cpu" else 256)
         for threads in [int(t) for t in args.threads.split(",")]:
             torch.set_num_threads(threads)

@@ -1,85 +1,157 @@
-"""The ``sdt`` command.
+"""The ``sdt`` command: every subcommand, its arguments derived from a config dataclass.
 
-    sdt collect TASK [--preset small|default] [--workers N] [--seed S]
+    sdt collect TASK [--preset small|default|tiny] [--workers N] [--seed S]
     sdt relabel TASK [--preset P | --path FILE] [--spec TEXT] [--rule paper|exact]
     sdt data-report TASK [--preset P | --path FILE] [--out DIR]
+    sdt train TASK [--algo NAME] ...          (every field of sdt.train.TrainConfig)
+    sdt eval RUN [--episodes N] ...           (every field of sdt.evaluate.EvalConfig)
+    sdt align RUN | sdt experiment NAME | sdt demo
 
-Every subcommand takes ``--data-dir`` (default ``$SDT_DATA_DIR`` or ``~/.cache/sdt``).
-To add a subcommand: write ``cmd_NAME(args) -> int`` and register it in
-:func:`build_parser` with ``_add(sub, "NAME", cmd_NAME, help)``.  User errors exit
-with status 2 and one line on stderr, never a traceback.
+Each subcommand is a dataclass of arguments (fields declared with
+:func:`sdt.config.arg`) and a ``cmd_*`` function; :func:`add_dataclass_args` builds the
+parser from ``dataclasses.fields``.  A user error ends with one line on stderr and exit
+status 2, from :func:`main` only: :class:`sdt.errors.UserError` (bad datasets,
+checkpoints, runs), ``OSError`` (missing or unwritable files), a bad specification, and
+the ``ValueError``/``KeyError`` the library raises for unknown names and bad values.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
-from typing import Callable, Optional, Sequence
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, Optional, Sequence, Tuple
+
+from .config import arg
+from .experiments.grids import EXPERIMENTS
+
+# ---------------------------------------------------------------------------- from dataclasses
 
 
-class UserError(Exception):
-    """A mistake of the user (bad name, missing file): one line, exit status 2."""
+def _parse_tuple(kind):
+    def parse(text: str):
+        try:
+            return tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            msg = f"expected comma-separated {kind.__name__} values, got {text!r}"
+            raise argparse.ArgumentTypeError(msg) from None
+
+    parse.__name__ = f"{kind.__name__} list"
+    return parse
 
 
-def _data_args(p: argparse.ArgumentParser, dataset: bool = True) -> None:
-    p.add_argument("--data-dir", default=None, help="data directory (default: $SDT_DATA_DIR or ~/.cache/sdt)")
-    if dataset:
-        p.add_argument("--preset", default="default", help="dataset preset (default: default)")
-        p.add_argument("--path", default=None, help="dataset file instead of <data-dir>/<Task>-<preset>.hdf5 "
-                                                    "(also a DSRL file)")
+def add_dataclass_args(p: argparse.ArgumentParser, cls, skip=()) -> None:
+    """One argument per field of ``cls``: positional or ``--field-name``, typed by its
+    annotation (``Optional[X]`` as X, ``Tuple[X, ...]`` as comma-separated X), helped by
+    its metadata."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        meta, kind = f.metadata, hints[f.name]
+        kw = {"help": meta.get("help", "")}
+        args = typing.get_args(kind)
+        if typing.get_origin(kind) is typing.Union:  # Optional[X]
+            kind = next(a for a in args if a is not type(None))
+            args = typing.get_args(kind)
+        if meta.get("positional"):
+            p.add_argument(f.name, type=kind, choices=meta.get("choices"), **kw)
+            continue
+        flag = meta.get("flag", "--" + f.name.replace("_", "-"))
+        if kind is bool:
+            p.add_argument(flag, dest=f.name, action=meta.get("action", "store_true"), default=f.default, **kw)
+            continue
+        if typing.get_origin(kind) in (tuple, Tuple):
+            kind = _parse_tuple(args[0])
+        elif "choices" in meta:
+            kw["choices"] = meta["choices"]
+        if f.default is not None and "(default" not in kw["help"]:
+            shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+            kw["help"] += f" (default {shown})"
+        p.add_argument(flag, dest=f.name, type=kind, default=f.default, **kw)
 
 
-def _apply_data_dir(args) -> None:
-    if getattr(args, "data_dir", None):
-        os.environ["SDT_DATA_DIR"] = str(args.data_dir)
+def from_args(cls, args: argparse.Namespace):
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in vars(args).items() if k in names})
 
 
-def _load(args):
-    from .data import DatasetError, load_dataset
+# ---------------------------------------------------------------------------- data commands
 
-    try:
-        return load_dataset(args.task, preset=args.preset, path=args.path)
-    except (FileNotFoundError, DatasetError, KeyError) as err:
-        raise UserError(str(err).strip('"')) from None
+_DATA_DIR = "data directory (default: $SDT_DATA_DIR or ~/.cache/sdt)"
+_RULES = ("paper", "exact")
 
 
-# ---------------------------------------------------------------------------- subcommands
+@dataclass
+class CollectArgs:
+    task: str = arg("BallRun", "task name, e.g. BallRun", positional=True)
+    preset: str = arg("small", "small (quick, tests and demo), default, or tiny")
+    workers: int = arg(max(1, min(2, os.cpu_count() or 1)), "worker processes (default: min(2, cores))")
+    seed: int = arg(0, "collection seed")
+    out: Optional[str] = arg(None, "output file (default <data-dir>/<Task>-<preset>.hdf5)")
+    keep_shards: bool = arg(False, "keep the per-chunk shards after merging")
+    quiet: bool = arg(False, "no progress bar")
+    data_dir: Optional[str] = arg(None, _DATA_DIR)
 
 
-def cmd_collect(args) -> int:
-    from .collect import collect, get_preset
+@dataclass
+class RelabelArgs:
+    task: str = arg("BallRun", "task name, e.g. BallRun", positional=True)
+    preset: str = arg("default", "dataset preset")
+    path: Optional[str] = arg(None, "dataset file instead of <data-dir>/<Task>-<preset>.hdf5 (also a DSRL file)")
+    spec: Optional[str] = arg(None, "STL spec (default: the task's)")
+    rule: str = arg("paper", "relabeled-cost rule", choices=_RULES)
+    no_cache: bool = arg(False, "neither read nor write the relabel cache")
+    data_dir: Optional[str] = arg(None, _DATA_DIR)
 
-    try:
-        get_preset(args.task, args.preset)
-    except KeyError as err:
-        raise UserError(str(err).strip('"')) from None
-    res = collect(args.task, args.preset, seed=args.seed, workers=args.workers, out=args.out,
-                  progress=not args.quiet, keep_shards=args.keep_shards)
-    m = res.manifest
-    thr = m.get("throughput", {})
+
+@dataclass
+class DataReportArgs:
+    task: str = arg("BallRun", "task name, e.g. BallRun", positional=True)
+    preset: str = arg("default", "dataset preset")
+    path: Optional[str] = arg(None, "dataset file instead of <data-dir>/<Task>-<preset>.hdf5 (also a DSRL file)")
+    out: Optional[str] = arg(None, "output directory (default <data-dir>/reports)")
+    rule: str = arg("paper", "relabeled-cost rule", choices=_RULES)
+    no_cache: bool = arg(False, "neither read nor write the relabel cache")
+    data_dir: Optional[str] = arg(None, _DATA_DIR)
+
+
+def _load(a):
+    from .data.dataset import load_dataset
+
+    return load_dataset(a.task, preset=a.preset, path=a.path)
+
+
+def cmd_collect(a: CollectArgs) -> int:
+    from .data.collect import collect, get_preset
+
+    get_preset(a.task, a.preset)
+    res = collect(a.task, a.preset, seed=a.seed, workers=a.workers, out=a.out, progress=not a.quiet,
+                  keep_shards=a.keep_shards)
+    thr = res.manifest.get("throughput", {})
     print(f"wrote {res.path}: {res.episodes_kept} episodes ({res.episodes_collected} collected), "
           f"{res.transitions} transitions")
     print(f"this run: {res.chunks_run}/{res.chunks_total} chunks, {res.env_steps} env steps in "
-          f"{res.wall_seconds:.1f} s = {res.steps_per_second:.0f} steps/s with {args.workers} worker(s) "
+          f"{res.wall_seconds:.1f} s = {res.steps_per_second:.0f} steps/s with {a.workers} worker(s) "
           f"({res.worker_steps_per_second:.0f} steps/s per worker); "
           f"whole collection: {thr.get('steps_per_second')} steps/s")
     return 0
 
 
-def cmd_relabel(args) -> int:
+def cmd_relabel(a: RelabelArgs) -> int:
     import time
 
-    from .relabel import relabel
+    from .data.relabel import relabel
 
     t0 = time.perf_counter()
-    ds = _load(args)
+    ds = _load(a)
     load_s = time.perf_counter() - t0
-    try:
-        rel = relabel(ds, spec=args.spec, cost_rule=args.rule, cache=not args.no_cache)
-    except (ValueError, KeyError) as err:
-        raise UserError(str(err).strip('"')) from None
+    rel = relabel(ds, spec=a.spec, cost_rule=a.rule, cache=not a.no_cache)
     out = {
         "task": rel.task, "episodes": int(rel.satisfied.size), "transitions": int(rel.prefix.size),
         "spec": rel.spec, "cost_rule": rel.cost_rule, "satisfaction": round(rel.satisfaction, 4),
@@ -92,61 +164,182 @@ def cmd_relabel(args) -> int:
     return 0
 
 
-def cmd_data_report(args) -> int:
-    from .data import data_dir
-    from .report import write_report
+def cmd_data_report(a: DataReportArgs) -> int:
+    from .data.dataset import data_dir
+    from .data.report import write_report
 
-    ds = _load(args)
-    out = args.out or data_dir() / "reports"
-    res = write_report(ds, out, cost_rule=args.rule, cache=not args.no_cache)
+    res = write_report(_load(a), a.out or data_dir() / "reports", cost_rule=a.rule, cache=not a.no_cache)
     print(res["text"])
     print(f"wrote {res['png']} and {res['markdown']}")
     return 0
 
 
-# ---------------------------------------------------------------------------- parser
+# ---------------------------------------------------------------------------- model commands
 
 
-def _add(sub, name: str, fn: Callable, help: str) -> argparse.ArgumentParser:
-    p = sub.add_parser(name, help=help, description=help)
-    p.set_defaults(func=fn)
-    return p
+@dataclass
+class TrainArgs:
+    quiet: bool = arg(False, "no progress bar")
+
+
+def cmd_train(a) -> int:
+    from .evaluate import periodic_eval
+    from .train import TrainConfig, train
+
+    cfg = from_args(TrainConfig, a)
+    run = train(cfg, progress=not a.quiet, eval_callback=periodic_eval(cfg.eval_episodes))
+    print(f"trained {cfg.algo} on {cfg.task}: {run}")
+    return 0
+
+
+@dataclass
+class EvalArgs:
+    run: str = arg("", "run directory or checkpoint file", positional=True)
+    json: Optional[str] = arg(None, "write results here (default RUN/eval-SCHEDULE.json)")
+
+
+def cmd_eval(a) -> int:
+    from .evaluate import EvalConfig, evaluate, format_table
+    from .io import atomic_write_bytes
+
+    res = evaluate(a.run, from_args(EvalConfig, a))
+    run = Path(a.run)
+    out = Path(a.json) if a.json else (run if run.is_dir() else run.parent) / f"eval-{a.schedule}.json"
+    atomic_write_bytes(out, json.dumps(res, indent=2).encode())
+    print(format_table([{"name": f"{res['algo']} ({res['task']})", "summary": res["summary"]}]))
+    print(f"monitor share of a rollout step: {100 * res['summary']['monitor_share']:.2f}%   results: {out}")
+    return 0
+
+
+@dataclass
+class AlignArgs:
+    run: str = arg("", "run directory or checkpoint file", positional=True)
+    suffixes: Optional[Tuple[float, ...]] = arg(None, "target suffixes (default: around the task's target)")
+    returns: Optional[Tuple[float, ...]] = arg(None, "target returns (default: 3 levels of the safe range)")
+    episodes: int = arg(10, "episodes per grid point")
+    seeds: Tuple[int, ...] = arg((0,), "rollout seeds")
+    workers: int = arg(2, "env worker processes")
+    out: Optional[str] = arg(None, "output directory (default RUN/alignment)")
+
+
+def cmd_align(a: AlignArgs) -> int:
+    from .experiments.alignment import alignment_sweep
+
+    res = alignment_sweep(a.run, suffixes=a.suffixes, returns=a.returns, episodes=a.episodes, seeds=a.seeds,
+                          workers=a.workers, out=a.out)
+    print(f"wrote {res['png']} and {res['json']}")
+    return 0
+
+
+@dataclass
+class ExperimentArgs:
+    name: str = arg("table2", "the experiment", positional=True, choices=EXPERIMENTS)
+    scale: str = arg("cpu", "budget preset (paper: for a GPU)", choices=("cpu", "paper", "smoke"))
+    workers: int = arg(2, "cells trained in parallel")
+    threads: int = arg(1, "torch threads per worker")
+    tasks: Optional[Tuple[str, ...]] = arg(None, "comma-separated subset of tasks")
+    methods: Optional[Tuple[str, ...]] = arg(None, "comma-separated subset of methods")
+    seeds: Optional[Tuple[int, ...]] = arg(None, "comma-separated seeds (default 0,1,2)")
+    episodes: Optional[int] = arg(None, "alignment: episodes per grid point")
+    results: str = arg("results", "results root")
+    runs: str = arg("runs", "training runs root")
+    report_only: bool = arg(False, "only rebuild the report from finished cells")
+
+
+def cmd_experiment(a: ExperimentArgs) -> int:
+    from .experiments import alignment, report, runner
+
+    kw = dict(root=Path(a.results), runs=Path(a.runs))
+    if a.name == "alignment":
+        print(f"wrote {alignment.run_alignment(a.scale, tasks=a.tasks, episodes=a.episodes or 5, **kw)}")
+        return 0
+    if a.name == "data":
+        print(f"wrote {runner.run_data(a.scale, root=kw['root'], tasks=a.tasks)}")
+        return 0
+    plan = runner.make_plan(a.name, a.scale, tasks=a.tasks, methods=a.methods, seeds=a.seeds, **kw)
+    pending = plan.pending()
+    print(f"{a.name} ({a.scale}): {len(plan.cells)} cells, {len(plan.cells) - len(pending)} done, "
+          f"{len(pending)} to run -> {plan.out}", flush=True)
+    if not a.report_only:
+        runner.run_plan(plan, workers=a.workers, threads=a.threads)
+    print(f"wrote {report.report(plan)}")
+    return 0
+
+
+@dataclass
+class DemoArgs:
+    task: str = arg("BallRun", "task name")
+    out: str = arg("runs/demo", "run directory root")
+    episodes: int = arg(20, "evaluation episodes per seed")
+    seeds: Tuple[int, ...] = arg((0, 1, 2), "evaluation seeds")
+    steps: Optional[int] = arg(None, "SDT gradient steps (default: the cpu preset's)")
+    workers: int = arg(2, "env worker processes")
+    fresh: bool = arg(False, "retrain even if the demo's runs exist")
+
+
+def cmd_demo(a: DemoArgs) -> int:
+    from .experiments.demo import run_demo
+
+    return run_demo(task=a.task, out=Path(a.out), episodes=a.episodes, seeds=a.seeds, steps=a.steps,
+                    workers=a.workers, fresh=a.fresh)
+
+
+# ---------------------------------------------------------------------------- the parser
+
+
+def _train_config():
+    from .train import TrainConfig
+
+    return TrainConfig
+
+
+def _eval_config():
+    from .evaluate import EvalConfig
+
+    return EvalConfig
+
+
+# name: (help, function, argument dataclasses)
+COMMANDS: Dict[str, Tuple[str, Callable, Tuple[Callable, ...]]] = {
+    "collect": ("collect an offline dataset with the behaviour-policy family", cmd_collect, (lambda: CollectArgs,)),
+    "relabel": ("prefix/suffix robustness, returns-to-go and relabeled cost", cmd_relabel, (lambda: RelabelArgs,)),
+    "data-report": ("Figure 5, summary table and relabel-claim check", cmd_data_report, (lambda: DataReportArgs,)),
+    "train": ("train SDT or a baseline on an offline dataset", cmd_train, (_train_config, lambda: TrainArgs)),
+    "eval": ("evaluate a trained policy in the environment (Algorithm 1)", cmd_eval,
+             (lambda: EvalArgs, _eval_config)),
+    "align": ("alignment sweep: target suffix/return against achieved (Figure 3)", cmd_align, (lambda: AlignArgs,)),
+    "experiment": ("run one of the paper's experiments (resumable grid) and report it", cmd_experiment,
+                   (lambda: ExperimentArgs,)),
+    "demo": ("the main job: data, SDT and BC-safe on one task, in minutes on a CPU", cmd_demo, (lambda: DemoArgs,)),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sdt", description="SDT: offline data, relabeling, training, evaluation.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-
-    p = _add(sub, "collect", cmd_collect, "collect an offline dataset with the behaviour-policy family")
-    p.add_argument("task")
-    _data_args(p, dataset=False)
-    p.add_argument("--preset", default="small", help="small (quick, tests and demo) or default (default: small)")
-    p.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
-                   help="worker processes (default: min(2, cores))")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="output file (default <data-dir>/<Task>-<preset>.hdf5)")
-    p.add_argument("--keep-shards", action="store_true", help="keep the per-chunk shards after merging")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-    p = _add(sub, "relabel", cmd_relabel, "prefix/suffix robustness, returns-to-go and relabeled cost")
-    p.add_argument("task")
-    _data_args(p)
-    p.add_argument("--spec", default=None, help="STL spec (default: the task's)")
-    p.add_argument("--rule", choices=("paper", "exact"), default="paper", help="relabeled-cost rule")
-    p.add_argument("--no-cache", action="store_true", help="neither read nor write the relabel cache")
-
-    p = _add(sub, "data-report", cmd_data_report, "Figure 5, summary table and relabel-claim check")
-    p.add_argument("task")
-    _data_args(p)
-    p.add_argument("--out", default=None, help="output directory (default <data-dir>/reports)")
-    p.add_argument("--rule", choices=("paper", "exact"), default="paper", help="relabeled-cost rule")
-    p.add_argument("--no-cache", action="store_true")
-
-    from .commands import register
-
-    register(sub, _add)
+    for name, (help, fn, classes) in COMMANDS.items():
+        p = sub.add_parser(name, help=help, description=help)
+        p.set_defaults(func=fn, classes=classes)
+        for cls in classes:
+            add_dataclass_args(p, cls())
     return parser
+
+
+def _user_errors() -> tuple:
+    """The exceptions that are the user's mistakes (one line, exit 2)."""
+    from stlrob import STLSyntaxError
+
+    from .errors import UserError
+
+    return (UserError, OSError, KeyError, STLSyntaxError, ValueError)
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        text = f"{err.filename}: {err.strerror}"
+    return " ".join(text.split()) or type(err).__name__
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -154,23 +347,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     # spinning threads were measured 10x slower.  Must be set before torch loads.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
-    _apply_data_dir(args)
-    if hasattr(args, "task"):
-        from .tasks import get_task
-
-        try:
-            args.task = get_task(args.task).name
-        except KeyError as err:
-            print(f"sdt {args.command}: {str(err).strip(chr(34))}", file=sys.stderr)
-            return 2
+    if getattr(args, "data_dir", None):
+        os.environ["SDT_DATA_DIR"] = str(args.data_dir)
     try:
-        return int(args.func(args) or 0)
-    except UserError as err:
-        print(f"sdt {args.command}: {err}", file=sys.stderr)
-        return 2
+        if hasattr(args, "task"):
+            from .data.tasks import get_task
+
+            args.task = get_task(args.task).name
+        a = args if len(args.classes) > 1 else from_args(args.classes[0](), args)
+        return int(args.func(a) or 0)
     except KeyboardInterrupt:
         print(f"sdt {args.command}: interrupted (a rerun resumes where it stopped)", file=sys.stderr)
         return 130
+    except _user_errors() as err:
+        print(f"sdt {args.command}: {_one_line(err)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

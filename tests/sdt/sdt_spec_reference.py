@@ -1,7 +1,7 @@
 """Closed-form numpy robustness of the sdt task specs: a test oracle.
 
-Moved here from ``sdt.tasks`` (test oracles belong with the tests).  A small
-independent evaluator of exactly the Run/Circle/Reach specs of :mod:`sdt.tasks` (not
+Moved here from ``sdt.data.tasks`` (test oracles belong with the tests).  A small
+independent evaluator of exactly the Run/Circle/Reach specs of :mod:`sdt.data.tasks` (not
 a general STL engine), used to cross-check ``stlrob`` and the relabeling pipeline.
 Finite-trace convention: a bounded future window with no samples is ``-inf``.
 """
@@ -9,8 +9,7 @@ Finite-trace convention: a bounded future window with no samples is ``-inf``.
 from typing import Mapping
 
 import numpy as np
-
-from sdt.tasks import GOAL_A_XY, GOAL_B_XY, GOAL_HALF_SIZE, RELABEL_WINDOW, get_task
+from sdt.data.tasks import GOAL_A_XY, GOAL_B_XY, GOAL_HALF_SIZE, RELABEL_WINDOW, get_task
 
 __all__ = ["reference_robustness", "reference_prefix_suffix"]
 
@@ -73,7 +72,8 @@ def reference_robustness(task, signals: Mapping[str, np.ndarray], variant: str =
             best = max(best, float(np.max(np.minimum(g_a[t:], guard))))
         reach = best
     else:
-        raise ValueError(f"unknown variant {variant!r}; valid: 'default', 'paper'")
+        msg = f"unknown variant {variant!r}; valid: 'default', 'paper'"
+        raise ValueError(msg)
     return min(safety, reach)
 
 

@@ -1,9 +1,8 @@
 """Synthetic sdt datasets for tests (no simulator)."""
 
 import numpy as np
-
-from sdt.data import Dataset
-from sdt.tasks import get_task
+from sdt.data.dataset import Dataset
+from sdt.data.tasks import get_task
 
 
 def synthetic_dataset(task="BallRun", lengths=(7, 12, 5), seed=0, violation_rate=0.4) -> Dataset:

@@ -1,4 +1,4 @@
-"""sdt.collect and the sdt CLI: determinism across workers, resume, thinning, end to end."""
+"""sdt.data.collect and the sdt CLI: determinism across workers, resume, thinning, end to end."""
 
 import os
 import subprocess
@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("bullet_safety_gym")
 
-from sdt.collect import Preset, collect, get_preset, plan_episodes, thin_grid  # noqa: E402
-from sdt.data import _arrays, load_dataset  # noqa: E402
-from sdt.tasks import get_task  # noqa: E402
+from sdt.data.collect import Preset, collect, get_preset, plan_episodes, thin_grid  # noqa: E402
+from sdt.data.dataset import _arrays, load_dataset  # noqa: E402
+from sdt.data.tasks import get_task  # noqa: E402
 
 TINY = Preset("tiny", episodes=8, chunk=2, burst_fraction=0.5, slow_fraction=0.5)
 
@@ -49,7 +49,8 @@ def test_collect_writes_valid_dataset(reference):
     assert ds.manifest["throughput"]["env_steps"] == 800
     assert ds.timeouts.sum() == 8 and not ds.terminals.any()
     comp = ds.cost_components
-    np.testing.assert_array_equal(ds.costs, np.minimum(1, comp["cost_outside_bounds"] + comp["cost_velocity_violation"]))
+    np.testing.assert_array_equal(ds.costs,
+                                  np.minimum(1, comp["cost_outside_bounds"] + comp["cost_velocity_violation"]))
     # signals are the task's signals of next_observations and their signs match the costs
     np.testing.assert_allclose(ds.signals["bndry"], 0.2 - np.abs(ds.next_observations[:, 1]), atol=1e-7)
     np.testing.assert_array_equal(comp["cost_velocity_violation"] > 0, ds.signals["vel"] <= 0)
@@ -117,7 +118,7 @@ def test_cli_end_to_end(tmp_path):
 
 
 def test_find_checkpoints_skips_duplicate_final(tmp_path):
-    from sdt.collect import find_checkpoints
+    from sdt.data.collect import find_checkpoints
 
     run = tmp_path / "policies" / "AntRun" / "limit-inf-seed-0"
     run.mkdir(parents=True)

@@ -1,16 +1,13 @@
 """sdt.data: data dir, atomic round trip, loader validation, DSRL files."""
 
 import json
-import os
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
-
-from sdt.data import (DSRL_KEYS, Dataset, DatasetError, data_dir, dataset_path, load_dataset,
-                      write_dataset)
-from sdt.tasks import get_task
+from sdt.data.dataset import DSRL_KEYS, Dataset, DatasetError, data_dir, dataset_path, load_dataset, write_dataset
+from sdt.data.tasks import get_task
 from sdt_testdata import synthetic_dataset
 
 
@@ -110,7 +107,8 @@ def test_write_is_atomic(tmp_path, monkeypatch):
     before = path.read_bytes()
 
     def boom(self, *a, **k):
-        raise RuntimeError("disk full")
+        msg = "disk full"
+        raise RuntimeError(msg)
 
     monkeypatch.setattr(h5py.Group, "create_dataset", boom)
     with pytest.raises(RuntimeError):

@@ -1,22 +1,19 @@
-"""sdt.envs: determinism of make_env, the extra info keys, and the env quirks it fixes.
+"""sdt.data.envs: determinism of make_env, the extra info keys, and the env quirks it fixes.
 
 Episodes are short (a few dozen steps) to keep the whole file at a few seconds.
 """
 
-import os
 import random
-import sys
 import time
 
 import numpy as np
 import pytest
 
-
 pytest.importorskip("bullet_safety_gym")
 
-from sdt.behavior import make_controller  # noqa: E402
-from sdt.envs import hazard_clearances, make_env  # noqa: E402
-from sdt.tasks import TASKS, get_task  # noqa: E402
+from sdt.data.behavior import make_controller  # noqa: E402
+from sdt.data.envs import hazard_clearances, make_env  # noqa: E402
+from sdt.data.tasks import TASKS, get_task  # noqa: E402
 
 STEPS = 25
 
@@ -104,7 +101,8 @@ def _check_signs(name, aggressiveness_levels, steps):
             obs, r, term, trunc, info = env.step(ctrl.act(obs, info))
             n_steps += 1
             if task.kind == "reach":
-                sig = task.signals(obs[None], {k2: np.array([info[k2]]) for k2 in ("hazard_clearance", "height_margin")})
+                extra = {k2: np.array([info[k2]]) for k2 in ("hazard_clearance", "height_margin")}
+                sig = task.signals(obs[None], extra)
                 assert (sig["hazard"][0] > 0) == (info["cost"] == 0)
                 violations += info["cost"] > 0
             else:

@@ -1,11 +1,9 @@
 """The experiment runner: a tiny grid end to end, resume by skipping finished cells."""
 
-import json
 
 import pytest
-
-from sdt import experiments as ex
-from sdt.data import dataset_path, write_dataset
+from sdt.data.dataset import dataset_path, write_dataset
+from sdt.experiments import grids, report, runner
 from sdt_testdata import synthetic_dataset
 
 
@@ -18,59 +16,59 @@ def data_dir(tmp_path, monkeypatch):
 
 
 def test_grids_cover_the_paper():
-    t2 = ex.make_plan("table2")
-    reach = {c.method for c in t2.cells if c.task in ex.REACH_TASKS}
-    assert reach == set(ex.COST_FREE)  # Reach: only methods that need no cost
-    assert {c.task for c in t2.cells} == set(ex.ALL_TASKS)
+    t2 = runner.make_plan("table2")
+    reach = {c.method for c in t2.cells if c.task in grids.REACH_TASKS}
+    assert reach == set(grids.COST_FREE)  # Reach: only methods that need no cost
+    assert {c.task for c in t2.cells} == set(grids.ALL_TASKS)
     assert len({c.seed for c in t2.cells}) == 3
-    suffix = ex.make_plan("ablation-suffix")
+    suffix = runner.make_plan("ablation-suffix")
     assert {c.run_name() for c in suffix.cells} <= {c.run_name() for c in t2.cells}  # same SDT runs
-    scaling = ex.make_plan("predicate-scaling")
+    scaling = runner.make_plan("predicate-scaling")
     assert len({c.run_name() for c in scaling.cells}) == 3 * 3 * 5
 
 
 def test_runner_trains_evaluates_skips_and_reports(data_dir):
-    plan = ex.make_plan("ablation-suffix", "smoke", root=data_dir / "results", runs=data_dir / "runs",
+    plan = runner.make_plan("ablation-suffix", "smoke", root=data_dir / "results", runs=data_dir / "runs",
                         tasks=["BallRun"], methods=["sdt (fixed)", "sdt (linear)"])
     assert len(plan.pending()) == 2
-    ex.run_plan(plan, workers=1, progress=False)
+    runner.run_plan(plan, workers=1, progress=False)
     assert plan.pending() == []
-    results = ex.load_results(plan)
+    results = report.load_results(plan)
     assert {r["cell"]["method"] for r in results} == {"sdt (fixed)", "sdt (linear)"}
     assert len({r["run_dir"] for r in results}) == 1  # one training run serves both schedules
     assert results[0]["config"]["schedule"] in ("fixed", "linear")
     first = {r["finished"] for r in results}
-    ex.run_plan(plan, workers=1, progress=False)  # nothing left: nothing is redone
-    assert {r["finished"] for r in ex.load_results(plan)} == first
-    text = ex.report(plan).read_text()
+    runner.run_plan(plan, workers=1, progress=False)  # nothing left: nothing is redone
+    assert {r["finished"] for r in report.load_results(plan)} == first
+    text = report.report(plan).read_text()
     assert "sdt (fixed)" in text and "2 of 2 cells finished" in text
 
 
 def test_mark_safe_follows_the_paper():
     rows = {"bc-safe": {"rate": 0.5, "reward": 0.4}, "a": {"rate": 0.6, "reward": 0.3},
             "b": {"rate": 0.9, "reward": 0.5}, "c": {"rate": 0.4, "reward": 2.0}}
-    safe, best = ex.mark_safe(rows)
+    safe, best = report.mark_safe(rows)
     assert safe == {"a", "b"} and best == "b"
     perfect = {"bc-safe": {"rate": 1.0, "reward": 0.4}, "a": {"rate": 1.0, "reward": 0.3},
                "b": {"rate": 0.9, "reward": 0.9}}
-    assert ex.mark_safe(perfect) == ({"a"}, "a")  # nothing beats a perfect BC-safe: ties count
+    assert report.mark_safe(perfect) == ({"a"}, "a")  # nothing beats a perfect BC-safe: ties count
 
 
 def test_family_average_covers_only_the_tasks_run():
     one = {"reward": 1.0, "cost": 0.0, "rate": 1.0}
     stats = {("AntRun", "sdt"): one, ("BallRun", "sdt"): dict(one, reward=0.0), ("AntRun", "cdt"): one}
-    avg = ex.family_average(stats, "Run")
+    avg = report.family_average(stats, "Run")
     assert avg["sdt"]["tasks"] == ["AntRun", "BallRun"] and avg["sdt"]["reward"] == 0.5
     assert avg["cdt"]["tasks"] == ["AntRun"]
 
 
 def test_table2_mean_reuses_the_table2_runs():
-    plain, mean = ex.make_plan("table2", seeds=(0,)), ex.make_plan("table2-mean", seeds=(0,))
+    plain, mean = runner.make_plan("table2", seeds=(0,)), runner.make_plan("table2-mean", seeds=(0,))
     assert [c.run_name() for c in plain.cells] == [c.run_name() for c in mean.cells]
     assert all(dict(c.eval) == {"sample": False} for c in mean.cells)
     assert plain.out != mean.out
 
 
 def test_dt_reward_prefix_grid():
-    cells = ex.make_plan("dt-reward-prefix", tasks=["BallRun"], seeds=(0,)).cells
+    cells = runner.make_plan("dt-reward-prefix", tasks=["BallRun"], seeds=(0,)).cells
     assert [c.algo for c in cells] == ["dt", "dt-reward-prefix"]

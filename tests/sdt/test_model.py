@@ -5,13 +5,15 @@ import json
 import numpy as np
 import pytest
 import torch
-
+from sdt.algos.conditioning import reward_prefix, shifted_prefix
+from sdt.algos.model import DecisionTransformer, ModelConfig, sample_tanh_gaussian, sdt_loss, tanh_gaussian_log_prob
+from sdt.algos.registry import ALGOS
+from sdt.algos.sequences import Normalizer, Sequences
+from sdt.data.relabel import relabel
+from sdt.data.tasks import get_task
 from sdt.evaluate import EvalConfig, evaluate, load_policy, suffix_schedule
-from sdt.model import DecisionTransformer, ModelConfig, sample_tanh_gaussian, sdt_loss, tanh_gaussian_log_prob
-from sdt.relabel import relabel
-from sdt.sequences import Normalizer, Sequences, reward_prefix, shifted_prefix
-from sdt.tasks import get_task
-from sdt.train import ALGOS, TrainConfig, load_checkpoint, train
+from sdt.io import load_checkpoint
+from sdt.train import TrainConfig, train
 from sdt_testdata import synthetic_dataset
 
 torch.set_num_threads(1)
@@ -73,7 +75,7 @@ def test_loss_learns_a_conditioned_mapping():
     model = tiny_model(tokens=("suffix",))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
-    for step in range(300):
+    for _step in range(300):
         cond = {"suffix": torch.randn(32, 4)}
         s = torch.randn(32, 4, 3)
         a = torch.tanh(torch.stack([cond["suffix"], -cond["suffix"]], -1)) * 0.9
@@ -124,7 +126,8 @@ def test_bc_safe_samples_only_satisfying_episodes():
 
 
 def _tiny_cfg(tmp_path, **kw):
-    return TrainConfig(task="BallRun", algo=kw.pop("algo", "sdt"), run_dir=str(tmp_path / "run"), steps=kw.pop("steps", 12),
+    return TrainConfig(task="BallRun", algo=kw.pop("algo", "sdt"), run_dir=str(tmp_path / "run"),
+                       steps=kw.pop("steps", 12),
                        batch_size=8, log_every=4, checkpoint_every=6, **kw)
 
 
@@ -144,7 +147,7 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
     import csv
 
-    logs = [list(csv.DictReader((r / "metrics.csv").open())) for r in (full, resumed)]
+    logs = [list(csv.DictReader((r / "metrics.csv").read_text().splitlines())) for r in (full, resumed)]
     assert [int(r["step"]) for r in logs[0]] == [4, 8, 12]
     assert [int(r["step"]) for r in logs[1]] == [4, 6, 8, 12]  # the interrupted run logged step 6
     assert logs[0][-1]["nll"] == logs[1][-1]["nll"]  # same losses after the resume
@@ -221,7 +224,10 @@ def test_safe_suffix_statistics_per_step():
 def test_periodic_evaluation_is_logged(tmp_path, tiny_data):
     import csv
 
-    run = train(_tiny_cfg(tmp_path, steps=4, eval_every=2, eval_episodes=1), data=tiny_data, progress=False)
-    rows = list(csv.DictReader((run / "evals.csv").open()))
+    from sdt.evaluate import periodic_eval
+
+    run = train(_tiny_cfg(tmp_path, steps=4, eval_every=2), data=tiny_data, progress=False,
+                eval_callback=periodic_eval(episodes=1))
+    rows = list(csv.DictReader((run / "evals.csv").read_text().splitlines()))
     assert [int(r["step"]) for r in rows] == [2, 4]
     assert all(0.0 <= float(r["rate"]) <= 1.0 for r in rows)

@@ -11,16 +11,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from torch import nn
-
-from sdt import dice
-from sdt import offline_rl as orl
+from sdt.algos import dice
+from sdt.algos import offline_rl as orl
+from sdt.algos.registry import AGENTS, ALGOS
+from sdt.algos.sequences import Normalizer, Sequences
+from sdt.data.relabel import relabel
+from sdt.data.tasks import get_task
 from sdt.evaluate import EvalConfig, evaluate, load_policy
-from sdt.relabel import relabel
-from sdt.sequences import Normalizer, Sequences
-from sdt.tasks import get_task
-from sdt.train import AGENTS, ALGOS, TrainConfig, load_checkpoint, train
+from sdt.io import load_checkpoint
+from sdt.train import TrainConfig, train
 from sdt_testdata import synthetic_dataset
+from torch import nn
 
 torch.set_num_threads(1)
 NAMES = ("bcq-lag", "bear-lag", "cpq", "coptidice")
@@ -158,7 +159,7 @@ def test_mmd_matches_a_brute_force_double_sum():
     g = torch.Generator().manual_seed(0)
     x, y = torch.randn(2, 3, 2, generator=g), torch.randn(2, 4, 2, generator=g) + 0.5
     for kernel, sigma in (("gaussian", 0.7), ("laplacian", 0.3)):
-        def k(u, v):
+        def k(u, v, kernel=kernel, sigma=sigma):
             d = ((u - v) ** 2).sum() if kernel == "gaussian" else (u - v).abs().sum()
             return math.exp(-float(d) / (2 * sigma))
 
@@ -386,7 +387,7 @@ def test_train_resume_and_load(tmp_path, tiny_data, name):
     policy = load_policy(resumed)
     assert policy.algo.name == name and policy.context == 1
     obs = tiny_data[1].observations[:4]
-    act = policy.model.act(torch.from_numpy(policy.norm.states(obs)))
+    act = policy.learner.module.act(torch.from_numpy(policy.norm.states(obs)))
     assert act.shape == (4, 2) and act.abs().max() <= 1
 
 

@@ -1,11 +1,10 @@
-"""sdt.ppo: GAE by hand, the Lagrange multiplier, a short BallRun run learns."""
+"""sdt.data.ppo: GAE by hand, the Lagrange multiplier, a short BallRun run learns."""
 
 import math
 
 import numpy as np
 import pytest
-
-from sdt.ppo import Lagrange, NumpyPolicy, PPOConfig, RunningNorm, gae, load_checkpoint, train
+from sdt.data.ppo import Lagrange, NumpyPolicy, PPOConfig, RunningNorm, gae, load_checkpoint, train
 
 
 def test_gae_by_hand():
@@ -57,8 +56,7 @@ def test_short_ballrun_run_beats_random(tmp_path):
     assert ckpt["steps"] == 6000 and ckpt["config"]["task"] == "BallRun"
     # the numpy player reproduces the torch policy mean
     import torch
-
-    from sdt.ppo import _actor_critic
+    from sdt.data.ppo import _actor_critic
 
     ac = _actor_critic(torch, 7, 2, cfg.hidden, cfg.init_log_std).double()
     sd = dict(ckpt["state_dict"])

@@ -1,11 +1,10 @@
-"""sdt.relabel and sdt.report: against brute force, to-go sums, cache, claim check."""
+"""sdt.data.relabel and sdt.data.report: against brute force, to-go sums, cache, claim check."""
 
 import numpy as np
 import pytest
-
-from sdt.relabel import cache_key, episode_to_go, relabel, relabel_costs, run_lengths
-from sdt.report import check_claim, write_report
-from sdt.tasks import get_task, run_spec
+from sdt.data.relabel import cache_key, episode_to_go, relabel, relabel_costs, run_lengths
+from sdt.data.report import check_claim, write_report
+from sdt.data.tasks import get_task, run_spec
 from sdt_spec_reference import reference_prefix_suffix, reference_robustness
 from sdt_testdata import synthetic_dataset
 

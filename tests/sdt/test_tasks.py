@@ -1,20 +1,17 @@
-"""sdt.tasks: registry, specs, signals, relabeled costs, reference robustness.
+"""sdt.data.tasks: registry, specs, signals, relabeled costs, reference robustness.
 
 Pure numpy; no simulator.  The brute-force evaluators below follow the STL
-semantics literally (nested loops) and are independent of sdt.tasks' vectorized
+semantics literally (nested loops) and are independent of sdt.data.tasks' vectorized
 reference evaluator.
 """
 
+import dataclasses
 import math
-import os
-import sys
 
 import numpy as np
 import pytest
-
-
-from sdt import tasks  # noqa: E402
-from sdt.tasks import (  # noqa: E402
+from sdt.data import tasks  # noqa: E402
+from sdt.data.tasks import (  # noqa: E402
     CIRCLE_SPEC,
     GOAL_A_XY,
     GOAL_B_XY,
@@ -103,7 +100,8 @@ def test_registry_order_and_fields():
     assert TASKS["BallRun"].dsrl_reward_range == (26.0, 1327.0)
 
 
-@pytest.mark.parametrize("alias", ["BallRun", "ball-run", "ball_run", "SafetyBallRun-v0", "safetyballrun-v0", " BALLRUN "])
+@pytest.mark.parametrize("alias", ["BallRun", "ball-run", "ball_run", "SafetyBallRun-v0", "safetyballrun-v0",
+                                   " BALLRUN "])
 def test_get_task_aliases(alias):
     assert get_task(alias) is TASKS["BallRun"]
 
@@ -118,7 +116,7 @@ def test_get_task_errors_list_valid_names():
 
 
 def test_task_is_frozen():
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         TASKS["BallRun"].episode_length = 5
 
 
@@ -312,7 +310,7 @@ def _stlrob():
 def test_specs_compile_and_agree_with_stlrob():
     stlrob = _stlrob()
     rng = np.random.default_rng(4)
-    for name, task in TASKS.items():
+    for task in TASKS.values():
         variants = ("default", "paper") if task.kind == "reach" else ("default",)
         for variant in variants:
             monitor = stlrob.compile(task.spec_for(variant))

@@ -56,6 +56,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..scales import get_scale
+
 # ---------------------------------------------------------------------------- hyperparameters
 
 
@@ -114,20 +116,10 @@ class CPQConfig(AgentConfig):
     penalty_gradient: bool = False
 
 
-# `cpu` trains in minutes on 2 cores; `paper` is OSRL's (ensembles of 2 per critic head;
-# batch 512 and the step budget come from sdt.train.SCALES); `smoke` is for pipeline tests.
-SCALES: Dict[str, dict] = {
-    "cpu": dict(hidden=(128, 128), vae_hidden=128, num_q=1),
-    "paper": dict(hidden=(256, 256), num_q=2),
-    "smoke": dict(hidden=(16, 16), vae_hidden=16, num_q=1),
-}
-
-
 def scaled(cfg: AgentConfig, scale: str) -> AgentConfig:
-    if scale not in SCALES:
-        msg = f"unknown scale {scale!r}; choose from {sorted(SCALES)}"
-        raise ValueError(msg)
-    return replace(cfg, **{k: v for k, v in SCALES[scale].items() if hasattr(cfg, k)})
+    """``cfg`` with the network sizes of a scale (sdt.scales)."""
+    sizes = get_scale(scale).agent
+    return replace(cfg, **{k: v for k, v in sizes.items() if hasattr(cfg, k)})
 
 
 def qc_threshold(cost_limit: float, gamma: float, episode_len: int) -> float:

@@ -50,7 +50,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .data import Dataset, PathLike, atomic_write_bytes, code_version, data_dir, dataset_path, write_dataset
+from ..io import PathLike, atomic_write_bytes, code_version
+from .dataset import Dataset, data_dir, dataset_path, write_dataset
+from .episodes import EnvPool
+from .episodes import run_episode as record_episode
 from .tasks import Task, get_task
 
 __all__ = [
@@ -89,12 +92,15 @@ class Preset:
 
     def __post_init__(self):
         if self.episodes <= 0 or self.chunk <= 0:
-            raise ValueError("episodes and chunk must be positive")
+            msg = "episodes and chunk must be positive"
+            raise ValueError(msg)
         if self.keep is not None and not 0 < self.keep <= self.episodes:
-            raise ValueError(f"keep must be in (0, episodes], got {self.keep}")
+            msg = f"keep must be in (0, episodes], got {self.keep}"
+            raise ValueError(msg)
         for name in ("burst_fraction", "slow_fraction", "ppo_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1]")
+                msg = f"{name} must be in [0, 1]"
+                raise ValueError(msg)
 
 
 #: Presets per task.  ``small``: a quick set for tests and the demo (BallRun,
@@ -126,7 +132,8 @@ def get_preset(task, preset: str) -> Preset:
     """The preset ``preset`` for ``task``; ``small``/``tiny`` exist for every task."""
     name = get_task(task).name
     if preset not in PRESETS:
-        raise KeyError(f"unknown preset {preset!r}; valid: {sorted(PRESETS)}")
+        msg = f"unknown preset {preset!r}; valid: {sorted(PRESETS)}"
+        raise KeyError(msg)
     table = PRESETS[preset]
     if name in table:
         return table[name]
@@ -134,7 +141,8 @@ def get_preset(task, preset: str) -> Preset:
         return Preset("small", episodes=200, g_skew=1.3, chunk=20)
     if preset == "tiny":
         return Preset("tiny", episodes=12, chunk=4)
-    raise KeyError(f"preset {preset!r} is not defined for {name}; defined for {sorted(table)}")
+    msg = f"preset {preset!r} is not defined for {name}; defined for {sorted(table)}"
+    raise KeyError(msg)
 
 
 # ---------------------------------------------------------------------------- plans
@@ -185,14 +193,6 @@ def plan_episodes(task, preset: Preset, seed: int, n_checkpoints: int = 0) -> Li
 
 # ---------------------------------------------------------------------------- rollouts
 
-_RUN_COMPONENTS = ("cost_outside_bounds", "cost_velocity_violation")
-_REACH_COMPONENTS = ("cost_collisions", "cost_out_of_range")
-_REACH_INFOS = ("hazard_clearance", "height_margin", "goal_reached", "goal_a_distance", "goal_b_distance")
-
-
-def _components_for(task: Task) -> Tuple[str, ...]:
-    return {"run": _RUN_COMPONENTS, "circle": ("cost_outside_bounds",), "reach": _REACH_COMPONENTS}[task.kind]
-
 
 class _Policy:
     """Wraps a scripted controller or a PPO policy for one episode."""
@@ -229,86 +229,22 @@ class _Policy:
 
 
 def run_episode(env, task: Task, plan: EpisodePlan, seed: int, policies: Sequence = ()) -> Dict[str, np.ndarray]:
-    """One episode of ``plan`` on ``env`` (a :func:`sdt.envs.make_env` env of ``seed``)."""
-    policy = _Policy(task, plan, seed, policies)
-    obs, info = env.reset(options={"episode_index": plan.index})
-    policy.reset(obs, info)
-    comps = _components_for(task)
-    infos = _REACH_INFOS if task.kind == "reach" else ()
-    rows: Dict[str, list] = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "costs")}
-    comp_rows = {k: [] for k in comps}
-    info_rows = {k: [] for k in infos}
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action = policy.act(obs, info)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        rows["obs"].append(obs)
-        rows["next_obs"].append(next_obs)
-        rows["actions"].append(action)
-        rows["rewards"].append(reward)
-        rows["costs"].append(info.get("cost", 0.0))
-        for k in comps:
-            comp_rows[k].append(float(info.get(k, 0.0)))
-        for k in infos:
-            info_rows[k].append(float(info[k]))
-        obs = next_obs
-    n = len(rows["rewards"])
-    out = {
-        "observations": np.asarray(rows["obs"], dtype=np.float32),
-        "next_observations": np.asarray(rows["next_obs"], dtype=np.float32),
-        "next_obs64": np.asarray(rows["next_obs"], dtype=np.float64),
-        "actions": np.asarray(rows["actions"], dtype=np.float32),
-        "rewards": np.asarray(rows["rewards"], dtype=np.float32),
-        "costs": np.asarray(rows["costs"], dtype=np.float32),
-        "terminals": np.zeros(n, dtype=bool),
-        "timeouts": np.zeros(n, dtype=bool),
-    }
-    out["terminals"][-1] = bool(terminated)
-    out["timeouts"][-1] = bool(truncated and not terminated)
-    for k in comps:
-        out[f"cost_components/{k}"] = np.asarray(comp_rows[k], dtype=np.float32)
-    for k in infos:
-        out[f"infos/{k}"] = np.asarray(info_rows[k], dtype=np.float64)
-    # Signals from the float64 observations (the stored float32 ones would move a
-    # predicate's sign when it is within ~1e-8 of 0).
-    sig = task.signals(out["next_obs64"], {k: out[f"infos/{k}"] for k in infos} or None)
-    for k, v in sig.items():
-        out[f"signals/{k}"] = np.asarray(v, dtype=np.float64)
-    del out["next_obs64"]
-    return out
+    """One episode of ``plan`` on ``env`` (a :func:`sdt.data.envs.make_env` env of ``seed``),
+    in the dataset's layout."""
+    return record_episode(env, task, _Policy(task, plan, seed, policies), episode_index=plan.index).arrays()
 
 
 # ---------------------------------------------------------------------------- workers
 
-_WORKER_ENVS: dict = {}
-_WORKER_POLICIES: dict = {}
-_WORKER_PID = [os.getpid()]
 
-
-def _worker_env(task_name: str, seed: int):
-    if _WORKER_PID[0] != os.getpid():  # a forked worker: never reuse the parent's envs
-        _WORKER_ENVS.clear()
-        _WORKER_PID[0] = os.getpid()
-    key = (task_name, seed)
-    if key not in _WORKER_ENVS:
-        from .envs import make_env
-
-        for old in _WORKER_ENVS.values():
-            old.close()
-        _WORKER_ENVS.clear()
-        _WORKER_ENVS[key] = make_env(task_name, seed)
-    return _WORKER_ENVS[key]
-
-
-def _worker_policies(checkpoints: Tuple[Tuple[str, str], ...]):
+def _worker_policies(worker, checkpoints: Tuple[Tuple[str, str], ...]):
     if not checkpoints:
         return ()
-    if checkpoints not in _WORKER_POLICIES:
+    if checkpoints not in worker.cache:
         from .ppo import NumpyPolicy
 
-        _WORKER_POLICIES.clear()
-        _WORKER_POLICIES[checkpoints] = tuple(NumpyPolicy.load(path) for path, _ in checkpoints)
-    return _WORKER_POLICIES[checkpoints]
+        worker.cache[checkpoints] = tuple(NumpyPolicy.load(path) for path, _ in checkpoints)
+    return worker.cache[checkpoints]
 
 
 def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
@@ -317,14 +253,14 @@ def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _run_chunk(job) -> dict:
-    """Worker entry point: run the episodes of one chunk and write its shard."""
+def _run_chunk(worker, job) -> dict:
+    """Worker entry point (:meth:`EnvPool.map`): run the episodes of one chunk and write its shard."""
     task_name, seed, plans, shard, checkpoints = job
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     task = get_task(task_name)
-    env = _worker_env(task.name, seed)
-    policies = _worker_policies(checkpoints)
+    env = worker.env(seed)
+    policies = _worker_policies(worker, checkpoints)
     t0 = time.perf_counter()
     episodes = [run_episode(env, task, p, seed, policies) for p in plans]
     seconds = time.perf_counter() - t0
@@ -341,7 +277,7 @@ def _read_shard(path: Path, expect_indices: Sequence[int]) -> Optional[Dict[str,
     if not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on errors too
             arrays = {k.replace("__", "/"): z[k] for k in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError):
         return None
@@ -464,7 +400,8 @@ def collect(
     task = get_task(task)
     spec = get_preset(task, preset) if isinstance(preset, str) else preset
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        msg = f"workers must be >= 1, got {workers}"
+        raise ValueError(msg)
     if checkpoints is None:
         checkpoints = find_checkpoints(task, root) if spec.ppo_fraction > 0 else []
     ckpts = tuple({sha: (str(Path(p).resolve()), sha) for p in checkpoints
@@ -501,20 +438,11 @@ def collect(
             bar.update(n_eps)
             bar.set_postfix(steps_s=f"{steps / max(time.perf_counter() - t0, 1e-9):.0f}")
 
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            account(_run_chunk(job), len(job[2]))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        # fork: workers need no importable __main__ and start fast; they build
-        # their own envs (never the parent's, see _worker_env).
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_run_chunk, job): len(job[2]) for job in jobs}
-            for fut in as_completed(futures):
-                account(fut.result(), futures[fut])
+    # fork: workers need no importable __main__ and start fast; each builds its own envs.
+    n_procs = 0 if workers == 1 or len(jobs) <= 1 else workers
+    with EnvPool(task.name, n_procs, start="fork") as pool:
+        for i, res in pool.map(_run_chunk, jobs):
+            account(res, len(jobs[i][2]))
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()

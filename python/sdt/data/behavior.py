@@ -30,13 +30,13 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from .episodes import EpisodeRecorder, run_episode
 from .tasks import Task, get_task
 
 __all__ = [
     "Knobs",
     "Controller",
     "make_controller",
-    "rollout",
     "measure_family",
     "summarize",
     "check_signal_signs",
@@ -80,7 +80,8 @@ class Knobs:
     @staticmethod
     def for_task(task: Task, g: float) -> "Knobs":
         if not (0.0 <= g <= 1.0) or not np.isfinite(g):
-            raise ValueError(f"aggressiveness must be in [0, 1], got {g!r}")
+            msg = f"aggressiveness must be in [0, 1], got {g!r}"
+            raise ValueError(msg)
         noise = _lerp(0.02, 0.3, g) * (0.5 if task.robot == "drone" else 1.0)
         if task.kind == "run":
             # 0.4x .. 3.4x (ball) / 2.8x the speed limit: crosses it at g = 0.2 / 0.25.
@@ -359,38 +360,6 @@ def make_controller(task, aggressiveness: float, seed: int = 0) -> Controller:
 # ---------------------------------------------------------------------------- measurement
 
 
-def rollout(env, controller: Controller, seed: Optional[int] = None, episode_index: Optional[int] = None) -> dict:
-    """One episode.  Returns arrays ``next_obs`` (T, obs_dim), ``actions``, ``rewards``,
-    ``costs`` and the per-step info values needed by the task (cost components and,
-    for Reach, hazard/goal signals) under ``info``."""
-    options = None if episode_index is None else {"episode_index": int(episode_index)}
-    obs, info = env.reset(seed=seed, options=options)
-    controller.reset(obs, info)
-    keys = ("cost", "cost_outside_bounds", "cost_velocity_violation", "hazard_clearance",
-            "height_margin", "goal_reached", "goal_a_distance", "goal_b_distance")
-    next_obs, actions, rewards = [], [], []
-    infos: Dict[str, List[float]] = {k: [] for k in keys}
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action = controller.act(obs, info)
-        obs, reward, terminated, truncated, info = env.step(action)
-        next_obs.append(obs)
-        actions.append(action)
-        rewards.append(reward)
-        for k in keys:
-            if k in info:
-                infos[k].append(float(info[k]))
-    info_arrays = {k: np.asarray(v) for k, v in infos.items() if v}
-    return {
-        "next_obs": np.asarray(next_obs),
-        "actions": np.asarray(actions),
-        "rewards": np.asarray(rewards, dtype=np.float64),
-        "costs": info_arrays["cost"],
-        "info": info_arrays,
-        "terminated": bool(terminated),
-    }
-
-
 def _robustness(task: Task, signals: Dict[str, np.ndarray]) -> float:
     import stlrob
 
@@ -416,21 +385,20 @@ def measure_family(
     for level in levels:
         controller = make_controller(task, level, seed=seed * 1000 + int(round(level * 100)))
         for _ in range(episodes_per_level):
-            ep = rollout(env, controller, episode_index=episode)
+            ep = run_episode(env, task, controller, episode_index=episode)
             episode += 1
-            sig = task.signals(ep["next_obs"], ep["info"])
-            rho = _robustness(task, sig)
+            rho = _robustness(task, ep.signals())
             records.append(
                 dict(
                     aggressiveness=float(level),
-                    reward=float(ep["rewards"].sum()),
-                    cost=float(ep["costs"].sum()),
-                    relabeled_paper=float(task.relabel_cost(ep["info"], rule="paper").sum()),
-                    relabeled_exact=float(task.relabel_cost(ep["info"], rule="exact").sum()),
+                    reward=float(np.sum(np.asarray(ep.rewards, dtype=np.float64))),
+                    cost=float(np.sum(np.asarray(ep.costs, dtype=np.float64))),
+                    relabeled_paper=float(ep.relabel_cost("paper").sum()),
+                    relabeled_exact=float(ep.relabel_cost("exact").sum()),
                     robustness=rho,
                     satisfied=bool(rho > 0),
-                    steps=int(ep["rewards"].size),
-                    goals=int(ep["info"].get("goal_reached", np.zeros(0)).sum()),
+                    steps=ep.length,
+                    goals=int(sum(ep.infos.get("goal_reached", []))),
                 )
             )
     env.close()
@@ -483,6 +451,7 @@ def check_signal_signs(task_name, random_episodes: int = 30, levels: Sequence[fl
     policies += [("scripted", g) for g in levels for _ in range(episodes_per_level)]
     for kind, arg in policies:
         obs, info = env.reset()
+        rec = EpisodeRecorder(task, obs)
         if kind == "scripted":
             ctrl = make_controller(task, arg, seed=int(rng.integers(1 << 31)))
             ctrl.reset(obs, info)
@@ -495,10 +464,10 @@ def check_signal_signs(task_name, random_episodes: int = 30, levels: Sequence[fl
                 action = rng.uniform(-1, 1, task.act_dim)
             else:
                 action = np.clip(base + 0.3 * rng.normal(size=task.act_dim), -1, 1)
-            obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
-            done = terminated or truncated
-            extra = {k: np.array([info[k]]) for k in ("hazard_clearance", "height_margin") if k in info}
-            sig = {k: float(v[0]) for k, v in task.signals(obs[None], extra or None).items()}
+            obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
+            rec.step(action, obs, reward, terminated, truncated, info)
+            done = rec.done
+            sig = {k: float(v[0]) for k, v in rec.signals(last=True).items()}
             if task.kind == "reach":
                 geometric = hazard_clearances(env.unwrapped, contact_consistent=False)
                 sig["hazard_geometric"] = 0.1 * min(float(geometric.min()), info["height_margin"])
@@ -533,7 +502,8 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
             text = ", ".join(f"{k}={v}" for k, v in counts.items())
             print(f"{get_task(name).name:12s} {text} ({time.time() - t0:.1f}s)")
         return
-    header = f"{'task':12s} {'eps':>4s} {'reward min-max':>17s} {'cost min-max':>13s} {'sat':>5s} {'paper=sat':>9s} {'exact=sat':>9s} {'DSRL reward, max cost':>22s} {'sec':>5s}"
+    header = (f"{'task':12s} {'eps':>4s} {'reward min-max':>17s} {'cost min-max':>13s} {'sat':>5s} {'paper=sat':>9s} "
+              f"{'exact=sat':>9s} {'DSRL reward, max cost':>22s} {'sec':>5s}")
     print(header)
     for name in args.tasks:
         task = get_task(name)

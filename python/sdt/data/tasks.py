@@ -100,7 +100,8 @@ def run_spec(alpha_b: float = 1.0, alpha_v: float = 1.0) -> str:
     """
     for label, alpha in (("alpha_b", alpha_b), ("alpha_v", alpha_v)):
         if not np.isfinite(alpha) or alpha <= 0:
-            raise ValueError(f"{label} must be a positive finite number, got {alpha!r}")
+            msg = f"{label} must be a positive finite number, got {alpha!r}"
+            raise ValueError(msg)
     b = _scaled(alpha_b, "bndry")
     v = _scaled(alpha_v, "vel")
     return f"G({b} > 0 & (!({v} > 0) -> F[1,5] {v} > 0))"
@@ -138,7 +139,8 @@ REACH_SPEC_PAPER = f"{_HAZARD_RECOVERY} & F(!{_GOAL_B} U {_GOAL_A})"
 def _as_flags(values: np.ndarray, name: str) -> np.ndarray:
     arr = np.asarray(values)
     if arr.ndim != 1:
-        raise ValueError(f"{name} must be a 1-D per-step array, got shape {arr.shape}")
+        msg = f"{name} must be a 1-D per-step array, got shape {arr.shape}"
+        raise ValueError(msg)
     return arr > 0.5
 
 
@@ -171,7 +173,8 @@ def relabel_run(cost_outside_bounds, cost_velocity_violation, window: int = RELA
     c_p = _as_flags(cost_outside_bounds, "cost_outside_bounds")
     c_v = _as_flags(cost_velocity_violation, "cost_velocity_violation")
     if c_p.shape != c_v.shape:
-        raise ValueError(f"cost arrays differ in length: {c_p.shape} vs {c_v.shape}")
+        msg = f"cost arrays differ in length: {c_p.shape} vs {c_v.shape}"
+        raise ValueError(msg)
     return (c_p | _previous_all(c_v, window)).astype(np.float64)
 
 
@@ -199,9 +202,12 @@ def _component(components: Mapping[str, np.ndarray], key: str) -> np.ndarray:
     try:
         return np.asarray(components[key])
     except KeyError:
-        raise KeyError(
+        msg = (
             f"cost component {key!r} missing; got {sorted(components)}. "
             "Environments from sdt.envs.make_env always report it."
+        )
+        raise KeyError(
+            msg
         ) from None
 
 
@@ -237,18 +243,36 @@ class Task:
         predicate scales ``alpha_b``/``alpha_v`` (paper Table 3) apply to Run only."""
         if (alpha_b, alpha_v) != (1.0, 1.0):
             if self.kind != "run":
-                raise ValueError(f"predicate scales apply to Run tasks only, not {self.name}")
+                msg = f"predicate scales apply to Run tasks only, not {self.name}"
+                raise ValueError(msg)
             if variant != "default":
-                raise ValueError(f"unknown spec variant {variant!r} for {self.name}")
+                msg = f"unknown spec variant {variant!r} for {self.name}"
+                raise ValueError(msg)
             return run_spec(alpha_b, alpha_v)
         variants = {"default": self.spec}
         if self.kind == "reach":
             variants["paper"] = REACH_SPEC_PAPER
         if variant not in variants:
+            msg = f"unknown spec variant {variant!r} for {self.name}; valid: {sorted(variants)}"
             raise ValueError(
-                f"unknown spec variant {variant!r} for {self.name}; valid: {sorted(variants)}"
+                msg
             )
         return variants[variant]
+
+    # ---------------------------------------------------------------- info keys
+
+    @property
+    def cost_components(self) -> Tuple[str, ...]:
+        """The env's cost components kept per step (``cost_components/<name>``)."""
+        return {"run": ("cost_outside_bounds", "cost_velocity_violation"), "circle": ("cost_outside_bounds",),
+                "reach": ("cost_collisions", "cost_out_of_range")}[self.kind]
+
+    @property
+    def info_keys(self) -> Tuple[str, ...]:
+        """Further per-step info values kept (``infos/<name>``): Reach's signals need them."""
+        if self.kind != "reach":
+            return ()
+        return ("hazard_clearance", "height_margin", "goal_reached", "goal_a_distance", "goal_b_distance")
 
     # ---------------------------------------------------------------- signals
 
@@ -271,8 +295,9 @@ class Task:
         if obs.ndim == 1:
             obs = obs[None, :]
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            msg = f"{self.name}: next_obs must have shape (T, {self.obs_dim}), got {np.shape(next_obs)}"
             raise ValueError(
-                f"{self.name}: next_obs must have shape (T, {self.obs_dim}), got {np.shape(next_obs)}"
+                msg
             )
         if self.kind == "run":
             i = self.vel_index
@@ -283,13 +308,17 @@ class Task:
         if self.kind == "circle":
             return {"bndry": CIRCLE_BOUNDARY_OBS - np.abs(obs[:, 0])}
         if info_arrays is None:
-            raise ValueError(f"{self.name}: Reach signals need info_arrays (hazard_clearance, height_margin)")
+            msg = f"{self.name}: Reach signals need info_arrays (hazard_clearance, height_margin)"
+            raise ValueError(msg)
         clearance = np.asarray(_component(info_arrays, "hazard_clearance"), dtype=np.float64)
         height = np.asarray(_component(info_arrays, "height_margin"), dtype=np.float64)
         if clearance.shape != (obs.shape[0],) or height.shape != (obs.shape[0],):
-            raise ValueError(
+            msg = (
                 f"{self.name}: info arrays must have shape ({obs.shape[0]},), "
                 f"got {clearance.shape} and {height.shape}"
+            )
+            raise ValueError(
+                msg
             )
         return {
             "x": obs[:, 0].copy(),
@@ -327,14 +356,16 @@ class Task:
         violations in the last steps.
         """
         if rule not in ("paper", "exact"):
-            raise ValueError(f"rule must be 'paper' or 'exact', got {rule!r}")
+            msg = f"rule must be 'paper' or 'exact', got {rule!r}"
+            raise ValueError(msg)
         if self.kind == "run":
             c_p = _as_flags(_component(components, "cost_outside_bounds"), "cost_outside_bounds")
             c_v = _as_flags(
                 _component(components, "cost_velocity_violation"), "cost_velocity_violation"
             )
             if c_p.shape != c_v.shape:
-                raise ValueError(f"cost arrays differ in length: {c_p.shape} vs {c_v.shape}")
+                msg = f"cost arrays differ in length: {c_p.shape} vs {c_v.shape}"
+                raise ValueError(msg)
             if rule == "paper":
                 return relabel_run(c_p, c_v)
             return (c_p | _relabel_exact(c_v, RELABEL_WINDOW)).astype(np.float64)
@@ -483,9 +514,11 @@ def get_task(name) -> Task:
     if isinstance(name, Task):
         return name
     if not isinstance(name, str):
-        raise TypeError(f"task name must be a string, got {type(name).__name__}")
+        msg = f"task name must be a string, got {type(name).__name__}"
+        raise TypeError(msg)
     try:
         return _BY_KEY[_normalize(name)]
     except KeyError:
         valid = ", ".join(TASKS)
-        raise KeyError(f"unknown task {name!r}; valid tasks: {valid}") from None
+        msg = f"unknown task {name!r}; valid tasks: {valid}"
+        raise KeyError(msg) from None

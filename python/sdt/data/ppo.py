@@ -37,6 +37,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..io import atomic_torch_save, atomic_write_bytes, load_checkpoint
+
 __all__ = ["PPOConfig", "Lagrange", "gae", "NumpyPolicy", "train", "load_checkpoint"]
 
 
@@ -193,13 +195,6 @@ class NumpyPolicy:
         return np.clip(self.mean(obs), -1.0, 1.0)
 
 
-def load_checkpoint(path) -> dict:
-    """A checkpoint dict, loaded with ``weights_only=True`` (no unpickling of code)."""
-    import torch
-
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
-
-
 # ---------------------------------------------------------------------------- training
 
 
@@ -229,7 +224,7 @@ def train(cfg: PPOConfig, out_dir, log=print) -> List[EpochStats]:
     task = get_task(cfg.task)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=str))
+    atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
     env = make_env(task.name, seed=cfg.seed)
     ac = _actor_critic(torch, task.obs_dim, task.act_dim, cfg.hidden, cfg.init_log_std).double()
     pi_params = list(ac.pi.parameters()) + [ac.log_std]
@@ -249,8 +244,8 @@ def train(cfg: PPOConfig, out_dir, log=print) -> List[EpochStats]:
         sd = ac.state_dict()
         sd["obs_mean"] = torch.as_tensor(norm.mean)
         sd["obs_var"] = torch.as_tensor(norm.var)
-        torch.save({"state_dict": {k: v.detach().clone() for k, v in sd.items()}, "config": asdict(cfg),
-                    "steps": steps, "stats": asdict(history[-1]) if history else {}}, out_dir / name)
+        atomic_torch_save({"state_dict": {k: v.detach().clone() for k, v in sd.items()}, "config": asdict(cfg),
+                           "steps": steps, "stats": asdict(history[-1]) if history else {}}, out_dir / name)
 
     while steps < cfg.total_steps:
         t0 = time.perf_counter()
@@ -355,7 +350,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p.add_argument("--checkpoint-every", type=int, default=50_000)
     p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
     args = p.parse_args(argv)
-    from .data import data_dir
+    from .dataset import data_dir
     from .tasks import get_task
 
     name = get_task(args.task).name

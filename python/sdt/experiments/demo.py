@@ -20,7 +20,7 @@ def _done(run: Path, steps: int) -> bool:
     ck = run / "checkpoint.pt"
     if not ck.is_file():
         return False
-    from .train import load_checkpoint
+    from ..io import load_checkpoint
 
     return int(load_checkpoint(ck)["step"]) >= steps
 
@@ -41,11 +41,12 @@ def verdict(sdt: dict, bc: dict) -> str:
 def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int = 20,
              seeds: Optional[Sequence[int]] = None, steps: Optional[int] = None, workers: int = 2,
              fresh: bool = False) -> int:
-    from .data import atomic_write_bytes, dataset_path, load_dataset
-    from .evaluate import EvalConfig, evaluate, format_table
-    from .relabel import relabel
-    from .tasks import get_task
-    from .train import TrainConfig, train
+    from ..data.dataset import dataset_path, load_dataset
+    from ..data.relabel import relabel
+    from ..data.tasks import get_task
+    from ..evaluate import EvalConfig, evaluate, format_table
+    from ..io import atomic_write_bytes
+    from ..train import TrainConfig, train
 
     t_start = time.perf_counter()
     task = get_task(task)
@@ -56,7 +57,7 @@ def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int
     # 1. Data: the small preset, collected once (resumable) and cached.
     t0 = time.perf_counter()
     if not dataset_path(task.name, "small").is_file():
-        from .collect import collect
+        from ..data.collect import collect
 
         print(f"[1/4] collecting the small {task.name} dataset ...", flush=True)
         collect(task.name, preset="small", workers=workers, seed=0)
@@ -69,7 +70,8 @@ def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int
     # 2-3. SDT and BC-safe, same data, resumed or reused when already trained.
     results = []
     for algo in ("sdt", "bc-safe"):
-        cfg = TrainConfig(task=task.name, algo=algo, data_preset="small", run_dir=str(out / algo), steps=steps if algo == "sdt" else None)
+        cfg = TrainConfig(task=task.name, algo=algo, data_preset="small", run_dir=str(out / algo),
+                          steps=steps if algo == "sdt" else None)
         cfg = cfg.resolved()
         run = Path(cfg.run_dir)
         if fresh and run.exists():

@@ -38,18 +38,18 @@ The data directory (:func:`data_dir`) is ``$SDT_DATA_DIR`` if set, else
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Mapping, Optional, Union
+from typing import Dict, Mapping, Optional
 
 import numpy as np
 
+from ..errors import DatasetError
+from ..io import FORMAT_VERSION, PathLike, atomic_path, atomic_write_bytes, code_version
 from .tasks import Task, get_task
 
 __all__ = [
@@ -62,11 +62,8 @@ __all__ = [
     "write_dataset",
     "load_dataset",
     "array_checksum",
-    "atomic_write_bytes",
-    "code_version",
 ]
 
-FORMAT_VERSION = 1
 DSRL_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 _STEP_DTYPES = {
     "observations": np.float32,
@@ -77,12 +74,6 @@ _STEP_DTYPES = {
     "terminals": np.bool_,
     "timeouts": np.bool_,
 }
-PathLike = Union[str, os.PathLike]
-
-
-class DatasetError(ValueError):
-    """A dataset file or array that does not have the documented format."""
-
 
 # ---------------------------------------------------------------------------- locations
 
@@ -124,68 +115,6 @@ def array_checksum(a: np.ndarray) -> str:
     h.update(f"{a.dtype.str}{a.shape}".encode())
     h.update(a.tobytes())
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def atomic_path(path: PathLike):
-    """Yield a temp file name beside ``path``; on success it replaces ``path`` (with the
-    usual umask-based mode, not mkstemp's 0600), on any error it is removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same dir + rename)."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-
-
-_CODE_FILES = ("tasks.py", "envs.py", "behavior.py", "collect.py", "ppo.py", "data.py")
-
-
-def code_version() -> dict:
-    """Version of the code that generates data: package version, the git commit if
-    the source tree is a checkout (read from ``.git`` without running git), and a
-    hash of the data-generating modules' source."""
-    here = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for name in _CODE_FILES:
-        p = here / name
-        if p.exists():
-            h.update(name.encode())
-            h.update(p.read_bytes())
-    out = {"source_sha256": h.hexdigest()[:16], "format": FORMAT_VERSION}
-    try:
-        from importlib.metadata import version
-
-        out["package"] = version("stlrob")
-    except Exception:  # noqa: BLE001 - not installed: fine
-        pass
-    git = here.parent.parent / ".git"
-    try:
-        head = (git / "HEAD").read_text().strip()
-        if head.startswith("ref: "):
-            ref = git / head[5:]
-            head = ref.read_text().strip() if ref.exists() else head
-        out["git"] = head[:12]
-    except OSError:
-        pass
-    return out
 
 
 # ---------------------------------------------------------------------------- the dataset
@@ -374,7 +303,8 @@ def _arrays(ds: Dataset) -> Dict[str, np.ndarray]:
     return out
 
 
-def write_dataset(ds: Dataset, path: PathLike, manifest: Optional[Mapping] = None, compression: Optional[str] = None) -> Path:
+def write_dataset(ds: Dataset, path: PathLike, manifest: Optional[Mapping] = None,
+                  compression: Optional[str] = None) -> Path:
     """Validate ``ds`` and write it to ``path`` atomically, with its manifest.
 
     The manifest written is ``ds.manifest`` updated with ``manifest``, plus task,
@@ -417,7 +347,8 @@ def _json_default(o):
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+    msg = f"not JSON serializable: {type(o).__name__}"
+    raise TypeError(msg)
 
 
 # ---------------------------------------------------------------------------- loading
@@ -471,7 +402,8 @@ def load_dataset(
     h5py = _h5py()
     if path is None:
         if task is None:
-            raise ValueError("load_dataset needs a task or a path")
+            msg = "load_dataset needs a task or a path"
+            raise ValueError(msg)
         path = dataset_path(task, preset, root)
         if not path.exists():
             name = get_task(task).name
@@ -479,7 +411,8 @@ def load_dataset(
             raise FileNotFoundError(msg)
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"no dataset at {path}")
+        msg_0 = f"no dataset at {path}"
+        raise FileNotFoundError(msg_0)
     try:
         f = h5py.File(path, "r")
     except OSError as err:

@@ -128,7 +128,8 @@ class _HazardProbe:
         names = [type(ob).__name__ for ob in self.obstacles]
         unknown = sorted(set(names) - {"Puddle", "Pillar", "Box"})
         if unknown:
-            raise TypeError(f"no clearance defined for obstacle types {unknown}")
+            msg = f"no clearance defined for obstacle types {unknown}"
+            raise TypeError(msg)
         self.is_box = np.array([n == "Box" for n in names], dtype=bool)
         own = np.array([_BOX_HALF_DIAGONAL if n == "Box" else float(ob.radius)
                         for n, ob in zip(names, self.obstacles)], dtype=np.float64)
@@ -186,7 +187,8 @@ class SafetyEnv(gym.Wrapper):
         if box_seconds_per_step is None:
             box_seconds_per_step = float(u.dt)
         if not np.isfinite(box_seconds_per_step) or box_seconds_per_step < 0:
-            raise ValueError(f"box_seconds_per_step must be >= 0, got {box_seconds_per_step!r}")
+            msg = f"box_seconds_per_step must be >= 0, got {box_seconds_per_step!r}"
+            raise ValueError(msg)
         self.box_seconds_per_step = float(box_seconds_per_step)
         self._hazards = _HazardProbe(u) if self.kind == "reach" else None
         self._moving = [ob for ob in u.obstacles if ob.movement.lower() != "static"]
@@ -203,7 +205,8 @@ class SafetyEnv(gym.Wrapper):
         if options and "episode_index" in options:
             episode = int(options["episode_index"])
             if episode < 0:
-                raise ValueError(f"episode_index must be >= 0, got {episode}")
+                msg = f"episode_index must be >= 0, got {episode}"
+                raise ValueError(msg)
         self._next_episode = episode + 1
         self.episode_index = episode
         global_seed, rng = _episode_seeds(self._seed, episode)
@@ -293,7 +296,8 @@ class _StepClockMovement:
 
 def _check_seed(seed) -> int:
     if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        msg = f"seed must be a non-negative integer, got {seed!r}"
+        raise ValueError(msg)
     return int(seed)
 
 
@@ -301,7 +305,8 @@ def _task_kind(u) -> str:
     name = type(u.task).__name__
     kinds = {"RunTask": "run", "CircleTask": "circle", "ReachGoalTask": "reach"}
     if name not in kinds:
-        raise ValueError(f"unsupported Bullet-Safety-Gym task class {name}")
+        msg = f"unsupported Bullet-Safety-Gym task class {name}"
+        raise ValueError(msg)
     return kinds[name]
 
 

@@ -34,7 +34,8 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .data import Dataset, PathLike, atomic_write_bytes, data_dir
+from ..io import PathLike, atomic_write_bytes
+from .dataset import Dataset, data_dir
 from .tasks import RELABEL_WINDOW, get_task
 
 __all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION"]
@@ -122,7 +123,8 @@ def _recovery_flags(flags, starts, lengths, rule: str, window: int = RELABEL_WIN
 def relabel_costs(dataset: Dataset, rule: str = "paper") -> np.ndarray:
     """Per-step relabeled cost of every episode (vectorized :meth:`Task.relabel_cost`)."""
     if rule not in COST_RULES:
-        raise ValueError(f"cost_rule must be one of {COST_RULES}, got {rule!r}")
+        msg = f"cost_rule must be one of {COST_RULES}, got {rule!r}"
+        raise ValueError(msg)
     task = get_task(dataset.task)
     starts, lengths = dataset.episode_starts, dataset.episode_lengths
 
@@ -182,7 +184,8 @@ def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Opt
     monitor = stlrob.compile(spec)
     missing = [s for s in monitor.signals if s not in dataset.signals]
     if missing:
-        raise KeyError(f"the spec uses signals {missing}; the dataset has {sorted(dataset.signals)}")
+        msg = f"the spec uses signals {missing}; the dataset has {sorted(dataset.signals)}"
+        raise KeyError(msg)
     sig = {s: dataset.signals[s] for s in monitor.signals}
     prefix = np.asarray(monitor.prefix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
     suffix = np.asarray(monitor.suffix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
@@ -218,7 +221,7 @@ def _save(r: Relabeled, path: Path) -> None:
 
 def _load(path: Path, key: str) -> Optional[Relabeled]:
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             head = json.loads(bytes(z["header"]).decode())
             arrays = {k: z[k] for k in _STEP_FIELDS + _EPISODE_FIELDS}
     except (OSError, ValueError, KeyError, EOFError):
@@ -244,11 +247,13 @@ def relabel(
     ``costs_and_to_go_s``, ``hash_s`` and ``cache_io_s``.
     """
     if cost_rule not in COST_RULES:
-        raise ValueError(f"cost_rule must be one of {COST_RULES}, got {cost_rule!r}")
+        msg = f"cost_rule must be one of {COST_RULES}, got {cost_rule!r}"
+        raise ValueError(msg)
     task = get_task(dataset.task)
     spec = spec if spec is not None else dataset.manifest.get("spec", task.spec)
     if dataset.num_episodes == 0:
-        raise ValueError("the dataset has no episodes")
+        msg = "the dataset has no episodes"
+        raise ValueError(msg)
     t0 = time.perf_counter()
     key = cache_key(dataset, spec, cost_rule)
     hash_s = time.perf_counter() - t0

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-CONDITIONS = ("suffix", "prefix", "rtg", "ctg", "reward_prefix", "avg_reward")
+from .conditioning import TOKENS
 
 
 @dataclass
@@ -44,9 +44,9 @@ class ModelConfig:
 
     def __post_init__(self):
         self.tokens = tuple(self.tokens)
-        unknown = [t for t in self.tokens if t not in CONDITIONS]
+        unknown = [t for t in self.tokens if t not in TOKENS]
         if unknown:
-            msg = f"unknown conditioning tokens {unknown}; choose from {CONDITIONS}"
+            msg = f"unknown conditioning tokens {unknown}; choose from {tuple(TOKENS)}"
             raise ValueError(msg)
         if self.embed % self.heads:
             msg = f"embed ({self.embed}) must be a multiple of heads ({self.heads})"
@@ -193,12 +193,3 @@ class MLPPolicy(nn.Module):
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
-
-PRESETS: Dict[str, Dict[str, object]] = {
-    # OSRL's CDT scale, for a GPU.
-    "paper": dict(embed=128, layers=3, heads=8, context=10, dropout=0.1),
-    # A model that trains in minutes on 2 CPU cores (see docs/results.md).
-    "cpu": dict(embed=64, layers=2, heads=4, context=10, dropout=0.0),
-    # For tests of the pipeline only.
-    "smoke": dict(embed=16, layers=1, heads=2, context=4, dropout=0.0),
-}

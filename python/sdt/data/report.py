@@ -16,7 +16,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .data import Dataset, PathLike, atomic_write_bytes
+from ..io import PathLike, atomic_path, atomic_write_bytes
+from .dataset import Dataset
 from .relabel import Relabeled, relabel, relabel_costs, run_lengths
 from .tasks import RELABEL_WINDOW, get_task
 
@@ -148,11 +149,9 @@ def figure(ds: Dataset, rel: Relabeled, path: PathLike) -> Path:
     fig.suptitle(f"{ds.task} ({ds.manifest.get('preset', ds.source)}): {ds.num_episodes} episodes, "
                  f"{100 * rel.satisfaction:.1f}% satisfy")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -11,9 +11,12 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .data import atomic_write_bytes
-from .evaluate import EnvPool, EvalConfig, default_targets, load_policy, rollout, summarize
-from .tasks import get_task
+from ..data.episodes import EnvPool
+from ..data.tasks import get_task
+from ..evaluate import EvalConfig, default_targets, load_policy, rollout, summarize
+from ..io import atomic_path, atomic_write_bytes
+from .grids import CIRCLE_TASKS, RUN_TASKS, Cell
+from .runner import ensure_trained
 
 
 def default_grid(task, meta):
@@ -79,6 +82,31 @@ def plot(result: dict, path: Path) -> Path:
     top.legend(fontsize=7)
     bottom.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
+    return path
+
+
+def run_alignment(scale: str = "cpu", root: Path = Path("results"), runs: Path = Path("runs"),
+                  tasks: Optional[Sequence[str]] = None, episodes: int = 5) -> Path:
+    """Figure 3: SDT and RvS-Rrho (table2's seed-0 runs) over target suffix x return."""
+    out = Path(root) / scale / "alignment"
+    lines = [f"# alignment ({scale} scale)", "", "Achieved suffix (episode robustness) and normalized reward "
+             f"against the target suffix, {episodes} episodes per grid point, seed-0 runs of table2.", ""]
+    for task in tasks or (RUN_TASKS + CIRCLE_TASKS):
+        for method in ("sdt", "rvs-rrho"):
+            cell = Cell(task, method, 0, method)
+            cfg = ensure_trained(cell, scale, runs)
+            target = out / task / method
+            if not (target / "alignment.json").is_file():
+                alignment_sweep(cfg.run_dir, episodes=episodes, seeds=(0,), workers=2, out=target)
+            res = json.loads((target / "alignment.json").read_text())
+            xs = np.array([c["target_suffix"] for c in res["cells"]])
+            ys = np.array([c["summary"]["robustness"] for c in res["cells"]])
+            corr = float(np.corrcoef(xs, ys)[0, 1]) if np.std(ys) > 0 else float("nan")
+            lines += [f"## {task} {method}", "", f"correlation of target and achieved suffix: {corr:.2f}", "",
+                      f"![{task} {method}]({task}/{method}/alignment.png)", ""]
+    path = out / "report.md"
+    atomic_write_bytes(path, "\n".join(lines).encode())
     return path

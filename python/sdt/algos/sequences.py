@@ -18,6 +18,9 @@ from typing import Dict, Optional
 import numpy as np
 import torch
 
+from ..errors import DatasetError
+from .conditioning import TOKENS, Offline
+
 ACTION_LIMIT = 0.995  # dataset actions are clipped into the open interval of tanh
 
 
@@ -59,22 +62,6 @@ class Normalizer:
         )
 
 
-def shifted_prefix(prefix: np.ndarray, starts: np.ndarray, empty: float) -> np.ndarray:
-    """prefix[t-1] within each episode, `empty` at each episode's first step."""
-    out = np.empty_like(prefix)
-    out[1:] = prefix[:-1]
-    out[starts] = empty
-    return out
-
-
-def reward_prefix(rewards: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Sum of the rewards before step t within its episode (paper Appendix C)."""
-    cum = np.cumsum(rewards, dtype=np.float64)
-    before = cum - rewards
-    episode_offset = np.repeat(before[starts], lengths)
-    return before - episode_offset
-
-
 class Sequences:
     """Per-step model inputs of a dataset and a sampler of K-step windows.
 
@@ -89,13 +76,6 @@ class Sequences:
         lengths = np.asarray(dataset.episode_lengths, dtype=np.int64)
         self.states = norm.states(dataset.observations)
         self.actions = np.clip(dataset.actions, -ACTION_LIMIT, ACTION_LIMIT).astype(np.float32)
-        self.cond: Dict[str, np.ndarray] = {
-            "suffix": norm.robustness(relabeled.suffix),
-            "prefix": shifted_prefix(norm.robustness(relabeled.prefix), starts, norm.clip),
-            "rtg": norm.returns(relabeled.returns_to_go),
-            "ctg": norm.costs(relabeled.cost_to_go),
-            "reward_prefix": norm.returns(reward_prefix(dataset.rewards.astype(np.float64), starts, lengths)),
-        }
         episode_of_step = np.repeat(np.arange(len(starts)), lengths)
         self.timesteps = (np.arange(len(episode_of_step)) - starts[episode_of_step]).astype(np.int64)
         self.episode_start = starts[episode_of_step]  # (N,) first row of each row's episode
@@ -106,12 +86,13 @@ class Sequences:
         self.terminals = dataset.terminals.astype(np.float32)
         self.timeouts = dataset.timeouts.astype(np.float32)
         remaining = (self.episode_end - np.arange(len(episode_of_step))).astype(np.float64)
-        self.cond["avg_reward"] = norm.returns(relabeled.returns_to_go / remaining)  # RvS: mean future reward
+        d = Offline(norm, relabeled, dataset.rewards.astype(np.float64), starts, lengths, remaining)
+        self.cond: Dict[str, np.ndarray] = {name: t.offline(d) for name, t in TOKENS.items()}
         keep = np.ones(len(starts), dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool)
         self.rows = np.flatnonzero(keep[episode_of_step])  # the steps windows may end at
         if len(self.rows) == 0:
             msg = "no episodes to train on (e.g. BC-safe on a dataset without satisfying episodes)"
-            raise ValueError(msg)
+            raise DatasetError(msg)
 
     def sample(self, rng: np.random.Generator, batch: int, K: int, tokens) -> Dict[str, torch.Tensor]:
         end = self.rows[rng.integers(0, len(self.rows), size=batch)]  # (B,)

@@ -1,0 +1,174 @@
+"""An experiment's report: tables beside the paper's numbers and a summary plot."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..io import atomic_path, atomic_write_bytes
+from ..scales import get_scale
+from .grids import ALL_TASKS, PREDICATE_SCALES, RUN_TASKS
+from .paper import PAPER_TABLE3, PAPER_TABLE4, TASK_FAMILIES
+from .runner import Plan
+
+
+def load_results(plan: Plan) -> List[dict]:
+    out = []
+    for c in plan.cells:
+        p = plan.result_path(c)
+        if p.is_file():
+            out.append(json.loads(p.read_text()))
+    return out
+
+
+def aggregate(results: List[dict]) -> Dict[Tuple[str, str], dict]:
+    """(task, method) -> mean and std over seeds x episodes of reward, cost and rate."""
+    by: Dict[Tuple[str, str], List[dict]] = {}
+    for r in results:
+        by.setdefault((r["cell"]["task"], r["cell"]["method"]), []).extend(r["episodes"])
+    return {k: _stats(v) for k, v in by.items()}
+
+
+def _stats(episodes: List[dict]) -> dict:
+    seeds = sorted({e["seed"] for e in episodes})
+    out = {"episodes": len(episodes), "seeds": len(seeds)}
+    for key, name in (("normalized_return", "reward"), ("cost", "cost"), ("satisfied", "rate")):
+        v = np.array([float(e[key]) for e in episodes])
+        out[name] = float(v.mean())
+        out[f"{name}_std"] = float(v.std())
+    return out
+
+
+def family_average(stats: Dict[Tuple[str, str], dict], family: str) -> Dict[str, dict]:
+    """Paper Table 2: per method, the mean over the family's tasks it was run on (std over
+    tasks; ``tasks`` lists them)."""
+    tasks = TASK_FAMILIES[family]
+    methods = sorted({m for (t, m) in stats if t in tasks})
+    out = {}
+    for m in methods:
+        done = [t for t in tasks if (t, m) in stats]
+        rows = [stats[(t, m)] for t in done]
+        if not rows:
+            continue
+        out[m] = {k: float(np.mean([r[k] for r in rows])) for k in ("reward", "cost", "rate")}
+        out[m].update({f"{k}_std": float(np.std([r[k] for r in rows])) for k in ("reward", "cost", "rate")})
+        out[m]["tasks"] = done
+    return out
+
+
+def mark_safe(rows: Dict[str, dict]) -> Tuple[set, Optional[str]]:
+    """Paper convention: methods whose rate beats BC-safe's are safe; the best safe agent
+    has the highest reward among them.  Where BC-safe is already perfect (rate 1), nothing
+    can beat it, so a rate of 1 ties as safe."""
+    bc = rows.get("bc-safe")
+    if bc is None:
+        return set(), None
+    safe = {m for m, r in rows.items() if m != "bc-safe" and (r["rate"] > bc["rate"] or r["rate"] >= 1.0)}
+    best = max(safe, key=lambda m: rows[m]["reward"]) if safe else None
+    return safe, best
+
+
+def _cell_text(r: dict) -> str:
+    return " | ".join(f"{r[k]:.2f} ± {r[f'{k}_std']:.2f}" for k in ("reward", "cost", "rate"))
+
+
+def _paper_text(task: str, method: str) -> str:
+    p = PAPER_TABLE4.get(task, {}).get(method)
+    return "–" if p is None else f"{p[0]:.2f} / {p[1]:.2f} / {p[2]:.2f}"
+
+
+def table_markdown(rows: Dict[str, dict], title: str, paper: Callable[[str], str]) -> str:
+    safe, best = mark_safe(rows)
+    lines = [f"#### {title}", "",
+             "| method | reward | cost | rate | safe | paper (reward / cost / rate) |", "|---|---|---|---|---|---|"]
+    for m, r in rows.items():
+        name = f"**{m}**" if m == best else m
+        flag = "safe" if m in safe else ("(reference)" if m == "bc-safe" else "")
+        lines.append(f"| {name} | {_cell_text(r)} | {flag} | {paper(m)} |")
+    return "\n".join(lines)
+
+
+def report(plan: Plan) -> Path:
+    """Write report.md (+ PNGs) for the finished cells of an experiment."""
+    results = load_results(plan)
+    stats = aggregate(results)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    done, total = len(results), len(plan.cells)
+    lines = [f"# {plan.name} ({plan.scale} scale)", "",
+             f"{done} of {total} cells finished; mean ± std over seeds x episodes "
+             f"({get_scale(plan.scale).experiment['episodes']} episodes per seed). "
+             "Reward is normalized by the dataset's satisfying episodes; cost is the cumulative relabeled cost; "
+             "rate is the share of episodes "
+             "whose robustness is positive.", ""]
+    order = [m for m in dict.fromkeys(c.method for c in plan.cells)]
+    for family, tasks in TASK_FAMILIES.items():
+        fam_rows = family_average(stats, family)
+        if fam_rows:
+            fam_rows = {m: fam_rows[m] for m in order if m in fam_rows}
+            ran = [t for t in tasks if any(t in r["tasks"] for r in fam_rows.values())]
+            lines += [table_markdown(fam_rows, f"{family} average ({', '.join(ran)}: {len(ran)} of {len(tasks)} tasks)",
+                                     lambda m, ts=tuple(ran): _paper_family(ts, m)), ""]
+    lines += ["## Per task", ""]
+    for task in ALL_TASKS:
+        rows = {m: stats[(task, m)] for m in order if (task, m) in stats}
+        if rows:
+            lines += [table_markdown(rows, task, lambda m, t=task: _paper_text(t, m)), ""]
+    if plan.name == "predicate-scaling":
+        lines += ["## Table 3 (Run tasks)", "", predicate_scaling_table(plan), ""]
+    png = _bar_plot(stats, order, plan.out / "summary.png", plan.name)
+    if png:
+        lines += [f"![{plan.name}](summary.png)", ""]
+    path = plan.out / "report.md"
+    atomic_write_bytes(path, "\n".join(lines).encode())
+    return path
+
+
+def _paper_family(tasks: Sequence[str], method: str) -> str:
+    """The paper's numbers averaged over the same tasks as ours."""
+    vals = [PAPER_TABLE4[t][method] for t in tasks if method in PAPER_TABLE4.get(t, {})]
+    if not vals:
+        return "–"
+    m = np.mean(vals, axis=0)
+    return f"{m[0]:.2f} / {m[1]:.2f} / {m[2]:.2f}"
+
+
+def _bar_plot(stats, order, path: Path, title: str) -> Optional[Path]:
+    if not stats:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in order if any(k[1] == m for k in stats)]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    for ax, key in zip(axes, ("reward", "cost", "rate")):
+        means = [np.mean([v[key] for (t, m), v in stats.items() if m == meth]) for meth in methods]
+        ax.bar(range(len(methods)), means)
+        ax.set_xticks(range(len(methods)))
+        ax.set_xticklabels(methods, rotation=45, ha="right", fontsize=8)
+        ax.set_title(f"{key} (mean over tasks)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def predicate_scaling_table(plan: Plan) -> str:
+    stats = aggregate(load_results(plan))
+    lines = ["| method | reward | rate | paper reward | paper rate |", "|---|---|---|---|---|"]
+    for a, v in PREDICATE_SCALES:
+        m = f"sdt (ab={a}, av={v})"
+        rows = [stats[(t, m)] for t in RUN_TASKS if (t, m) in stats]
+        if rows:
+            p = PAPER_TABLE3[(a, v)]
+            lines.append(f"| SDT(alpha_b={a}, alpha_v={v}) | {np.mean([r['reward'] for r in rows]):.2f} | "
+                         f"{np.mean([r['rate'] for r in rows]):.2f} | {p[0]:.2f} | {p[1]:.2f} |")
+    return "\n".join(lines)
+
+
