@@ -15,6 +15,7 @@ import importlib.util
 import os
 import stat
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Union
 
@@ -82,7 +83,9 @@ def load_checkpoint(path: PathLike, keys=()) -> dict:
         msg = f"no checkpoint at {path}"
         raise FileNotFoundError(msg)
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about odd pickles before it refuses them
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, zipfile.BadZipFile,
             AttributeError, TypeError, KeyError) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__

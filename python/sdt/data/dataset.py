@@ -366,22 +366,47 @@ def _task_from_filename(path: Path) -> Optional[Task]:
         return None
 
 
+def _memory_bytes() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+        return 1 << 40
+
+
+def _node(f, key: str, where):
+    """The HDF5 object at ``key`` (None if absent); broken links are format errors."""
+    try:
+        return f.get(key)
+    except (KeyError, RuntimeError, OSError, ValueError) as err:
+        _fail(f"cannot open {key!r} ({err})", where)
+
+
 def _read(f, key: str, where) -> np.ndarray:
     h5py = _h5py()
-    node = f.get(key)
+    node = _node(f, key, where)
     if node is None:
         _fail(f"missing key {key!r}", where)
     if not isinstance(node, h5py.Dataset):
         _fail(f"{key!r} is a group, expected an array", where)
     if node.dtype.kind not in "biuf":
         _fail(f"{key!r} has non-numeric dtype {node.dtype}", where)
-    return node[()]
+    size = int(np.prod(node.shape, dtype=object)) * node.dtype.itemsize
+    if size > _memory_bytes():
+        _fail(f"{key!r} declares shape {node.shape} ({size / 2**30:.0f} GiB), more than this machine's memory",
+              where)
+    try:
+        return node[()]
+    except (OSError, RuntimeError, ValueError, MemoryError) as err:
+        _fail(f"cannot read {key!r} ({type(err).__name__}: {err})", where)
 
 
 def _group(f, name: str, where) -> Dict[str, np.ndarray]:
-    if name not in f:
+    node = _node(f, name, where)
+    if node is None:
         return {}
-    return {k: _read(f, f"{name}/{k}", where) for k in sorted(f[name].keys())}
+    if not isinstance(node, _h5py().Group):
+        _fail(f"{name!r} is an array, expected a group", where)
+    return {k: _read(f, f"{name}/{k}", where) for k in sorted(node.keys())}
 
 
 def load_dataset(
@@ -429,11 +454,18 @@ def _load_ours(f, path: Path, task, verify: bool) -> Dataset:
         raw = raw.decode()
     try:
         manifest = json.loads(raw)
-    except (TypeError, json.JSONDecodeError) as err:
+    except (TypeError, ValueError) as err:
         _fail(f"manifest is not JSON ({err})", path)
+    if not isinstance(manifest, dict):
+        _fail(f"manifest must be a JSON object, got {type(manifest).__name__}", path)
     if manifest.get("format") != FORMAT_VERSION:
         _fail(f"format {manifest.get('format')!r} is not supported (expected {FORMAT_VERSION})", path)
-    name = get_task(manifest["task"]).name
+    try:
+        name = get_task(manifest.get("task")).name
+    except (KeyError, TypeError) as err:
+        _fail(f"manifest names no known task ({err})", path)
+    if not isinstance(manifest.get("spec", ""), str) or not isinstance(manifest.get("checksums", {}), dict):
+        _fail("manifest 'spec' must be a string and 'checksums' an object", path)
     if task is not None and get_task(task).name != name:
         _fail(f"holds {name}, not {get_task(task).name}", path)
     arrays = {k: _read(f, k, path) for k in DSRL_KEYS}
