@@ -100,25 +100,25 @@ class CollectArgs:
 
 
 @dataclass
-class RelabelArgs:
+class DatasetArgs:
+    """A dataset and its relabeling rule (relabel, data-report)."""
+
     task: str = arg("BallRun", "task name, e.g. BallRun", positional=True)
     preset: str = arg("default", "dataset preset")
     path: Optional[str] = arg(None, "dataset file instead of <data-dir>/<Task>-<preset>.hdf5 (also a DSRL file)")
-    spec: Optional[str] = arg(None, "STL spec (default: the task's)")
     rule: str = arg("paper", "relabeled-cost rule", choices=_RULES)
     no_cache: bool = arg(False, "neither read nor write the relabel cache")
     data_dir: Optional[str] = arg(None, _DATA_DIR)
 
 
 @dataclass
-class DataReportArgs:
-    task: str = arg("BallRun", "task name, e.g. BallRun", positional=True)
-    preset: str = arg("default", "dataset preset")
-    path: Optional[str] = arg(None, "dataset file instead of <data-dir>/<Task>-<preset>.hdf5 (also a DSRL file)")
+class RelabelArgs(DatasetArgs):
+    spec: Optional[str] = arg(None, "STL spec (default: the task's)")
+
+
+@dataclass
+class DataReportArgs(DatasetArgs):
     out: Optional[str] = arg(None, "output directory (default <data-dir>/reports)")
-    rule: str = arg("paper", "relabeled-cost rule", choices=_RULES)
-    no_cache: bool = arg(False, "neither read nor write the relabel cache")
-    data_dir: Optional[str] = arg(None, _DATA_DIR)
 
 
 def _load(a):
