@@ -8,24 +8,56 @@ from __future__ import annotations
 
 import argparse
 import io
+import itertools
 import json
 import math
 import os
+import stat
 import sys
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Iterator, List, Optional, Sequence, TextIO
 
 import numpy as np
 
 from . import STLSyntaxError, compile, parse
 
 MAX_SPEC_BYTES = 1_000_000
-MAX_CSV_BYTES = 1 << 30  # a CSV trajectory is read into memory: bound it
+# A CSV trajectory is parsed as a stream into one float64 array: at most 4 bytes of text
+# per value ("0,0\n"), so the array takes at most 4x this.  Use .npy for more.
+MAX_CSV_BYTES = 1 << 28
 
 
 class UserError(Exception):
     """A problem with the command's input; printed as one line, exit status 2."""
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _input_file(path: Path, what: str, streams_ok: bool = False) -> os.stat_result:
+    """stat() a file the user names, with one-line errors; FIFOs and devices only when
+    the reader streams."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file") from None
+    except OSError as err:
+        raise UserError(f"{path}: cannot read {what}: {err.strerror}") from None
+    if stat.S_ISREG(st.st_mode) or (streams_ok and (stat.S_ISFIFO(st.st_mode) or stat.S_ISCHR(st.st_mode))):
+        return st
+    raise UserError(f"{path}: is {_kind(st.st_mode)}, not a {what}")
 
 
 def _spec_text(spec: str) -> str:
@@ -34,24 +66,51 @@ def _spec_text(spec: str) -> str:
         return spec
     path = Path(spec[1:])
     try:
-        if path.stat().st_size > MAX_SPEC_BYTES:
-            raise UserError(f"{path}: spec file larger than {MAX_SPEC_BYTES} bytes")
-        return path.read_text()
+        _input_file(path, "spec file", streams_ok=True)
+        with open(path, encoding="utf-8") as f:
+            text = f.read(MAX_SPEC_BYTES + 1)
+    except UserError as err:
+        raise UserError(f"cannot read spec file: {err}") from None
     except OSError as err:
         raise UserError(f"cannot read spec file {path}: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise UserError(f"spec file {path} is not UTF-8 text (byte {err.start})") from None
+    if len(text) > MAX_SPEC_BYTES:
+        raise UserError(f"{path}: spec file larger than {MAX_SPEC_BYTES} bytes")
+    return text
 
 
-def _read_csv(text: str, name: str) -> Dict[str, np.ndarray]:
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+def _csv_lines(stream: TextIO, name: str) -> Iterator[str]:
+    """The stream's lines that are not blank or comments, at most MAX_CSV_BYTES in all."""
+    left = MAX_CSV_BYTES
+    while True:
+        line = stream.readline(left + 1)  # a bounded read, even for one endless line
+        if not line:
+            return
+        left -= len(line)
+        if left < 0:
+            raise UserError(f"{name}: CSV larger than {MAX_CSV_BYTES} bytes; use .npy or .npz for large trajectories")
+        text = line.strip()
+        if text and not text.startswith("#"):
+            yield line
+
+
+def _read_csv(stream: TextIO, name: str) -> Dict[str, np.ndarray]:
+    """A header row of names, then rows of numbers; parsed as a stream (numpy's C
+    reader, in chunks), so memory is the array itself."""
+    lines = _csv_lines(stream, name)
+    header_line = next(lines, None)
+    if header_line is None:
         raise UserError(f"{name}: no data (a CSV trajectory needs a header row and samples)")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in header_line.split(",")]
     if any(not h for h in header):
-        raise UserError(f"{name}: empty column name in the header row {lines[0]!r}")
-    if len(lines) == 1:
+        raise UserError(f"{name}: empty column name in the header row {header_line.strip()!r}")
+    _check_unique(header, f"{name}: the header row")
+    first = next(lines, None)
+    if first is None:
         raise UserError(f"{name}: empty trajectory (only a header row)")
     try:
-        data = np.loadtxt(io.StringIO("\n".join(lines[1:])), delimiter=",", ndmin=2, dtype=np.float64)
+        data = np.loadtxt(itertools.chain([first], lines), delimiter=",", comments="#", ndmin=2, dtype=np.float64)
     except ValueError as err:
         raise UserError(f"{name}: not a numeric CSV below the header: {err}") from None
     if data.shape[1] != len(header):
@@ -59,51 +118,115 @@ def _read_csv(text: str, name: str) -> Dict[str, np.ndarray]:
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
+def _check_unique(names: List[str], where: str) -> None:
+    seen = set()
+    for n in names:
+        if n in seen:
+            raise UserError(f"{where} names {n!r} twice")
+        seen.add(n)
+
+
+def _check_npy_header(f, size: int, name: str) -> None:
+    """Refuse an .npy whose header declares more data than the file holds (a crafted
+    shape would otherwise make numpy allocate it)."""
+    start = f.tell()
+    version = np.lib.format.read_magic(f)
+    read_header = np.lib.format.read_array_header_2_0 if version >= (2, 0) else np.lib.format.read_array_header_1_0
+    shape, _fortran, dtype = read_header(f)
+    needed, available = math.prod(shape) * dtype.itemsize, size - (f.tell() - start)
+    if needed > available:
+        raise UserError(f"{name}: the header declares shape {shape} of {dtype} ({needed} bytes), "
+                        f"but the file holds {available} bytes after its header")
+    f.seek(start)
+
+
+def _load_npz(p: Path) -> Dict[str, np.ndarray]:
+    with np.load(p, allow_pickle=False) as z:
+        for info in z.zip.infolist():
+            with z.zip.open(info) as member:
+                _check_npy_header(member, info.file_size, f"{p}: {info.filename}")
+        return {k: z[k] for k in z.files}
+
+
 def load_trajectory(path: str, signals: Optional[List[str]]):
     """Read TRAJ: .npy (2-D with --signals, or structured), .npz, .csv, or - (CSV on stdin)."""
     if path == "-":
-        return _read_csv(sys.stdin.read(), "stdin")
+        return _read_csv(sys.stdin, "stdin")
     p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{path}: no such file")
     suffix = p.suffix.lower()
+    if suffix not in (".csv", ".npz", ".npy"):
+        _input_file(p, "trajectory file")
+        raise UserError(f"{path}: unknown format {suffix!r}; use .npy, .npz, .csv or - for CSV on stdin")
+    _input_file(p, "trajectory file", streams_ok=suffix == ".csv")
     try:
         if suffix == ".csv":
-            if p.stat().st_size > MAX_CSV_BYTES:
-                raise UserError(f"{path}: CSV larger than {MAX_CSV_BYTES} bytes; use .npy or .npz for large trajectories")
-            return _read_csv(p.read_text(), path)
+            with open(p, encoding="utf-8") as f:
+                return _read_csv(f, path)
         if suffix == ".npz":
-            with np.load(p, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
-        if suffix == ".npy":
-            a = np.load(p, allow_pickle=False)
-            if a.dtype.names is not None:
-                return a
-            if signals is None:
-                raise UserError(f"{path}: a plain .npy array needs --signals naming its columns, e.g. --signals x,v")
-            if a.ndim == 1 and len(signals) == 1:
-                a = a[:, None]
-            if a.ndim != 2 or a.shape[1] != len(signals):
-                raise UserError(f"{path}: array of shape {a.shape} does not have the {len(signals)} columns {signals}")
-            return {name: a[:, i] for i, name in enumerate(signals)}
+            return _load_npz(p)
+        with open(p, "rb") as f:
+            _check_npy_header(f, os.fstat(f.fileno()).st_size, path)
+            a = np.load(f, allow_pickle=False)
+        if a.dtype.names is not None:
+            return a
+        if signals is None:
+            raise UserError(f"{path}: a plain .npy array needs --signals naming its columns, e.g. --signals x,v")
+        if a.ndim == 1 and len(signals) == 1:
+            a = a[:, None]
+        if a.ndim != 2 or a.shape[1] != len(signals):
+            raise UserError(f"{path}: array of shape {a.shape} does not have the {len(signals)} columns {signals}")
+        return {name: a[:, i] for i, name in enumerate(signals)}
     except UserError:
         raise
-    except (ValueError, OSError, EOFError) as err:
+    except UnicodeDecodeError as err:
+        raise UserError(f"{path}: not UTF-8 text (byte {err.start})") from None
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
         raise UserError(f"{path}: cannot read: {err}") from None
-    raise UserError(f"{path}: unknown format {suffix!r}; use .npy, .npz, .csv or - for CSV on stdin")
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:
-    """Write atomically: a temporary file in the same folder, then rename."""
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent or ".", prefix=f".{target.name}.", suffix=".tmp")
+    """Write an .npy file.  A regular file (or a new one) is replaced atomically: a
+    temporary file in the same folder, fsync, rename, with the permissions of the file
+    it replaces or, for a new one, those the umask gives.  A FIFO or device is written
+    into, never replaced; a directory is refused."""
+    target = Path(os.path.realpath(path))  # through symlinks: replace what they point to
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, array, allow_pickle=False)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        st: Optional[os.stat_result] = target.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as err:
+        raise UserError(f"cannot write {path}: {err.strerror}") from None
+    try:
+        if st is not None and stat.S_ISDIR(st.st_mode):
+            raise UserError(f"cannot write {path}: it is a directory")
+        if st is not None and not stat.S_ISREG(st.st_mode):  # FIFO, device, socket: write into it
+            data = io.BytesIO()
+            np.save(data, array, allow_pickle=False)  # np.save seeks, which pipes cannot
+            with open(target, "wb") as f:
+                f.write(data.getbuffer())
+            return
+        if not target.parent.is_dir():
+            raise UserError(f"cannot write {path}: no directory {target.parent}")
+        mode = stat.S_IMODE(st.st_mode) if st is not None else 0o666 & ~_umask()
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, array, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(tmp, mode)
+            os.replace(tmp, target)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    except OSError as err:
+        raise UserError(f"cannot write {path}: {err.strerror or err}") from None
+
+
+def _umask() -> int:
+    mask = os.umask(0o22)  # the only way to read it; set back at once (one thread here)
+    os.umask(mask)
+    return mask
 
 
 def _number(x: float):
@@ -112,6 +235,10 @@ def _number(x: float):
 
 def cmd_eval(args) -> int:
     signals = [s.strip() for s in args.signals.split(",")] if args.signals else None
+    if signals is not None:
+        if any(not name for name in signals):
+            raise UserError(f"--signals {args.signals!r} has an empty name")
+        _check_unique(signals, "--signals")
     monitor = compile(_spec_text(args.spec), boundary=args.boundary, until=args.until, rho_max=args.rho_max)
     traj = load_trajectory(args.traj, signals)
     if args.series == "prefix":
@@ -175,16 +302,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# What a user's input can raise: each becomes one line on stderr and exit status 2.
+USER_ERRORS = (UserError, ValueError, KeyError, TypeError, OSError, MemoryError, zipfile.BadZipFile)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except STLSyntaxError as err:
+    except STLSyntaxError as err:  # the one message with more lines: the caret under the text
         print(f"stlrob: error: {err}", file=sys.stderr)
-    except (UserError, ValueError, KeyError, TypeError) as err:
-        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"stlrob: error: {msg}", file=sys.stderr)
+    except USER_ERRORS as err:
+        print(f"stlrob: error: {_one_line(err)}", file=sys.stderr)
     return 2
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, KeyError) and err.args:
+        text = str(err.args[0])
+    elif isinstance(err, MemoryError):
+        text = f"out of memory{': ' + str(err) if str(err) else ''}"
+    elif isinstance(err, OSError) and err.strerror:
+        text = f"{err.filename}: {err.strerror}" if err.filename else err.strerror
+    else:
+        text = str(err) or type(err).__name__
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

@@ -214,7 +214,7 @@ class OnlineMonitor:
             if isinstance(sample, Mapping):
                 sample = _mapping_sample(sample, self.signals)
             else:
-                sample = _numeric(np.asarray(sample), "sample")
+                sample = _numeric(_asarray(sample), "sample")
         try:
             return self._push(sample)
         except _core.NanError as err:
@@ -257,7 +257,7 @@ class _PropagatingOnlineMonitor(OnlineMonitor):
             if isinstance(sample, Mapping):
                 sample = _mapping_sample(sample, self.signals)
             else:
-                sample = _numeric(np.asarray(sample), "sample")
+                sample = _numeric(_asarray(sample), "sample")
         value = self._push(sample)  # checks the shape; check_nan is off: no NaN error
         self._mask[:] = self._mask_row(sample.tolist())
         return math.nan if self._taint_push(self._mask) > 0 else value
@@ -290,15 +290,20 @@ def _threads(threads: Optional[int], episodes: int) -> int:
 
 def _lengths(lengths) -> List[int]:
     """Episode lengths as Python integers (exact, whatever their dtype), all positive."""
-    if np.ma.isMaskedArray(lengths) and np.ma.is_masked(lengths):
-        msg = "lengths must not be a masked array with masked entries"
-        raise ValueError(msg)
-    a = np.asarray(lengths)
-    if a.ndim != 1 or not (np.issubdtype(a.dtype, np.integer) or a.dtype == object or a.size == 0):
-        msg = f"lengths must be a 1-D sequence of integers, got {a.dtype} with shape {a.shape}"
-        raise TypeError(msg)
+    if isinstance(lengths, np.ndarray):
+        if np.ma.is_masked(lengths):
+            msg = "lengths must not be a masked array with masked entries"
+            raise ValueError(msg)
+        if lengths.ndim != 1 or not (np.issubdtype(lengths.dtype, np.integer) or lengths.dtype == object):
+            msg = f"lengths must be a 1-D sequence of integers, got {lengths.dtype} with shape {lengths.shape}"
+            raise TypeError(msg)
+        items = lengths.tolist()
+    else:
+        items = list(lengths)
     out = []
-    for e, n in enumerate(a.tolist()):
+    for e, n in enumerate(items):
+        if isinstance(n, np.integer):
+            n = int(n)
         if isinstance(n, bool) or not isinstance(n, int):
             msg = f"lengths must be integers; episode {e} has {n!r}"
             raise TypeError(msg)
@@ -307,6 +312,17 @@ def _lengths(lengths) -> List[int]:
             raise ValueError(msg)
         out.append(n)
     return out
+
+
+def _asarray(x) -> np.ndarray:
+    """np.asarray, except that the masked entries of a masked array become NaN (missing
+    samples: an error by default, NaN outputs with nan="propagate")."""
+    if isinstance(x, np.ma.MaskedArray):
+        if x.dtype.kind not in "biuf":
+            msg = f"a masked array must hold numbers, got dtype {x.dtype}"
+            raise TypeError(msg)
+        return np.ma.filled(x.astype(np.float64), np.nan)
+    return np.asarray(x)
 
 
 def _numeric(a: np.ndarray, what: str) -> np.ndarray:
@@ -321,7 +337,8 @@ def _mapping_sample(sample: Mapping, signals) -> np.ndarray:
     if missing:
         msg = f"sample is missing signals {missing}; expected {list(signals)}"
         raise KeyError(msg)
-    return _numeric(np.array([sample[s] for s in signals]), "sample")
+    values = [math.nan if sample[s] is np.ma.masked else sample[s] for s in signals]  # masked: missing
+    return _numeric(np.array(values), "sample")
 
 
 def as_rows(traj: Trajectory, signals: Sequence[str]) -> np.ndarray:
@@ -331,7 +348,7 @@ def as_rows(traj: Trajectory, signals: Sequence[str]) -> np.ndarray:
     if isinstance(traj, Mapping):
         return _rows_from_mapping(traj, signals)
     try:
-        a = np.asarray(traj)
+        a = _asarray(traj)
     except ValueError as err:
         msg = f"trajectory is not a rectangular array: {err}"
         raise ValueError(msg) from None
@@ -356,7 +373,7 @@ def _rows_from_mapping(traj: Mapping, signals: Sequence[str]) -> np.ndarray:
         raise KeyError(msg)
     columns: List[np.ndarray] = []
     for name in signals:
-        col = np.asarray(traj[name])
+        col = _asarray(traj[name])
         if col.ndim != 1:
             msg = f"signal {name!r} must be 1-D, got shape {col.shape}"
             raise ValueError(msg)
