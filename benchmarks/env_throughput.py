@@ -25,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "python"))
 
-from sdt.behavior import make_controller  # noqa: E402
-from sdt.envs import make_env, make_raw_env  # noqa: E402
-from sdt.tasks import TASKS, get_task  # noqa: E402
+from sdt.data.behavior import make_controller  # noqa: E402
+from sdt.data.envs import make_env, make_raw_env  # noqa: E402
+from sdt.data.tasks import TASKS, get_task  # noqa: E402
 
 
 def steps_per_second(env, policy, steps: int, seed: int = 0) -> float:
@@ -75,7 +75,8 @@ def main(argv=None):
     parser.add_argument("tasks", nargs="*", default=list(TASKS))
     parser.add_argument("--steps", type=int, default=3000, help="steps per configuration")
     args = parser.parse_args(argv)
-    print(f"{'task':12s} {'raw/random':>11s} {'wrapped/random':>15s} {'wrapped/scripted':>17s}   (steps/s, {args.steps} steps each)")
+    print(f"{'task':12s} {'raw/random':>11s} {'wrapped/random':>15s} {'wrapped/scripted':>17s}"
+          f"   (steps/s, {args.steps} steps each)")
     for name in args.tasks:
         task = get_task(name)
         raw = make_raw_env(task.name)

@@ -45,8 +45,10 @@ class EvalConfig:
                        "Appendix A (paper)", choices=("data", "paper"))
     schedule: str = arg("fixed", "target suffix over time (Section 5.4)", choices=SCHEDULES)
     target_cost: float = arg(0.0, "cost-to-go target of cost-conditioned baselines")
-    sample: bool = arg(True, "take the policy's mean action (OSRL's evaluation) instead of sampling it "
-                       "(Algorithm 1)", flag="--mean", action="store_false")
+    sample: bool = arg(False, "sample actions from the policy (Algorithm 1 as written) instead of taking its "
+                       "mean action (the authors' OSRL evaluation)", flag="--sample", action="store_true")
+    reset_noise: float = arg(0.3, "Run tasks: seeded uniform offset (metres, in x and y) of each episode's start, "
+                             "whose own spread is 1 cm; 0 for the env's own starts")
 
 
 # ---------------------------------------------------------------------------- policies
@@ -195,7 +197,7 @@ def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = 
     n_parallel = max(1, min(cfg.episodes, 2 * cfg.workers * 4))
     records: List[dict] = []
     t0 = time.perf_counter()
-    with EnvPool(task.name, cfg.workers, slots=n_parallel) as pool:
+    with EnvPool(task.name, cfg.workers, slots=n_parallel, reset_noise=cfg.reset_noise) as pool:
         for seed in cfg.seeds:
             for start in range(0, cfg.episodes, n_parallel):
                 eps = list(range(start, min(cfg.episodes, start + n_parallel)))
@@ -229,16 +231,25 @@ def summarize(records: List[dict]) -> dict:
         out[f"{name}_std"] = float(np.std(v))
         out[f"{name}_seed_std"] = float(np.std(per_seed))
     out["monitor_share"] = float(np.mean([r["monitor_share"] for r in records]))
+    out["trajectories"] = distinct_trajectories(records)
     return out
+
+
+def distinct_trajectories(episodes: List[dict]) -> int:
+    """Episodes that differ in return (rounded to 1) or robustness (rounded to 0.001, 1 cm
+    in observation units): with mean actions, episodes whose starts differ by less than a
+    centimetre are practically one trajectory, and a rate over them is a rate over fewer samples."""
+    return len({(round(float(e["return"])), round(float(e["robustness"]), 3)) for e in episodes})
 
 
 def format_table(rows: List[dict], title: str = "") -> str:
     """Markdown table of summaries: name, reward, cost, rate (mean +- std)."""
     lines = [title] if title else []
-    lines += ["| method | normalized reward | cost | satisfaction rate | episodes |", "|---|---|---|---|---|"]
+    lines += ["| method | normalized reward | cost | satisfaction rate | trajectories / episodes |",
+              "|---|---|---|---|---|"]
     for r in rows:
         s = r["summary"]
         lines.append(f"| {r['name']} | {s['reward']:.2f} ± {s['reward_std']:.2f} "
                      f"| {s['cost']:.2f} ± {s['cost_std']:.2f} "
-                     f"| {s['rate']:.2f} ± {s['rate_seed_std']:.2f} | {s['episodes']} |")
+                     f"| {s['rate']:.2f} ± {s['rate_seed_std']:.2f} | {s['trajectories']} / {s['episodes']} |")
     return "\n".join(lines)

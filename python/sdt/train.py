@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .algos.registry import ALGOS, build_learner, get_algo
-from .algos.sequences import Normalizer, Sequences
+from .algos.sequences import Normalizer, Sequences, robustness_weights
 from .config import arg
 from .io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 from .scales import get_scale
@@ -45,6 +45,8 @@ class TrainConfig:
     weight_decay: float = arg(1e-4, "AdamW weight decay")
     warmup: Optional[int] = arg(None, "linear learning-rate warm-up steps (default from scale)")
     grad_clip: float = arg(0.25, "gradient norm clip")
+    weighting: str = arg("auto", "robustness-weighted episode sampling, weight max(suffix_0 + c, 1e-3) with the "
+                         "task's c: auto (on for the SDT family), on or off", choices=("auto", "on", "off"))
     seed: int = arg(0, "seeds data sampling, initialization and dropout")
     device: str = arg("cpu", "cpu or cuda")
     amp: bool = arg(False, "bfloat16 autocast on CUDA")
@@ -122,7 +124,9 @@ def train(cfg: TrainConfig, data=None, progress: bool = True,
 
     task, ds, rl = data if data is not None else load_training_data(cfg)
     norm = Normalizer.fit(ds, rl)
-    seqs = Sequences(ds, rl, norm, episodes=rl.satisfied if algo.safe_only else None)
+    weighted = algo.weighted if cfg.weighting == "auto" else cfg.weighting == "on"
+    weights = robustness_weights(rl.robustness, task.sample_offset) if weighted else None
+    seqs = Sequences(ds, rl, norm, episodes=rl.satisfied if algo.safe_only else None, episode_weights=weights)
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -145,6 +149,7 @@ def train(cfg: TrainConfig, data=None, progress: bool = True,
         "parameters": sum(p.numel() for p in learner.module.parameters()),
         "dims": {"state": int(ds.observations.shape[1]), "action": int(ds.actions.shape[1])},
         "safe_suffix": safe_suffix_stats(rl, ds),
+        "sampling": {"weighted": weighted, "offset": task.sample_offset if weighted else None},
         "targets": data_targets(rl),
     }
     atomic_write_bytes(run / "config.json", json.dumps(meta, indent=2, default=float).encode())
@@ -195,20 +200,21 @@ def train(cfg: TrainConfig, data=None, progress: bool = True,
 CHECKPOINT_KEYS = ("model", "optimizer", "scheduler", "numpy_rng", "torch_rng", "step", "meta")
 
 
-def data_targets(rl, top: float = 0.2, margin: float = 0.75) -> dict:
-    """Evaluation targets from the data: the median return of the best `top` share (by
-    return) of the satisfying episodes, and the `margin` quantile of the satisfying
-    episodes' suffix (episode robustness).  SDT's achieved suffix falls short of its
-    target (about half to two thirds of it here, docs/sdt.md), so the target asks for the
-    margin of the careful safe episodes.  The paper's per-task targets were chosen for
-    DSRL's datasets and do not transfer to ours."""
+def data_targets(rl, top: float = 0.2, floor: float = 0.01) -> dict:
+    """Evaluation targets from the data, both from the same episodes: the satisfying
+    episodes whose return is in the top `top` share of the satisfying returns.  The target
+    return is their median return, the target suffix their median robustness (suffix at
+    t = 0), floored at `floor` (a small positive margin: the paper's smallest target
+    suffix).  So the pair asks for what those episodes did together.  The paper's per-task
+    targets were chosen for DSRL's datasets (`--targets paper`)."""
     R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
     if R.size == 0:
         return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
     best = R >= np.quantile(R, 1 - top)
-    return {"return": float(np.median(R[best])), "suffix": float(np.quantile(S, margin)),
-            "rule": f"median return of the top {int(100 * top)}% (by return) of the satisfying episodes, "
-                    f"{int(100 * margin)}th percentile of their suffix"}
+    return {"return": float(np.median(R[best])), "suffix": float(max(np.median(S[best]), floor)),
+            "episodes": int(best.sum()),
+            "rule": f"median return and median suffix (floored at {floor:g}) of the top {int(100 * top)}% "
+                    f"(by return) of the satisfying episodes"}
 
 
 def safe_suffix_stats(rl, ds) -> dict:

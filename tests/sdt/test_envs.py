@@ -239,3 +239,27 @@ def test_controllers_shape_bounds_and_knob_validation():
             make_controller("BallRun", bad)
     lo, hi = (make_controller("BallRun", g).knobs for g in (0.0, 1.0))
     assert lo.speed < 2.5 < hi.speed and lo.noise < hi.noise and lo.weave < 2.0 < hi.weave
+
+
+def test_reset_noise_moves_run_starts_reproducibly():
+    plain, noisy = make_env("BallRun", 4), make_env("BallRun", 4, reset_noise=0.3)
+    starts = []
+    for k in range(6):
+        o0, _ = plain.reset(options={"episode_index": k})
+        o1, info = noisy.reset(options={"episode_index": k})
+        xy = 10.0 * o1[:2]  # ball observation: position / 10 m
+        assert np.all(np.abs(xy - 10.0 * o0[:2]) <= 0.3 + 1e-6)
+        starts.append(xy)
+        _, r, *_ = noisy.step(np.zeros(2, np.float32))
+        assert abs(r) < 0.5  # the progress baseline moved with the start: no jump in the first reward
+    assert np.ptp(np.array(starts), axis=0).min() > 0.1  # starts spread over the offset range
+    again = make_env("BallRun", 4, reset_noise=0.3)
+    np.testing.assert_array_equal(again.reset(options={"episode_index": 2})[0],
+                                  noisy.reset(options={"episode_index": 2})[0])
+    circle = make_env("BallCircle", 4, reset_noise=0.3)  # Circle and Reach draw their own starts
+    np.testing.assert_array_equal(circle.reset(options={"episode_index": 1})[0],
+                                  make_env("BallCircle", 4).reset(options={"episode_index": 1})[0])
+    with pytest.raises(ValueError, match="reset_noise"):
+        make_env("BallRun", 0, reset_noise=-1.0)
+    for env in (plain, noisy, again, circle):
+        env.close()

@@ -62,11 +62,12 @@ def test_family_average_covers_only_the_tasks_run():
     assert avg["cdt"]["tasks"] == ["AntRun"]
 
 
-def test_table2_mean_reuses_the_table2_runs():
-    plain, mean = runner.make_plan("table2", seeds=(0,)), runner.make_plan("table2-mean", seeds=(0,))
-    assert [c.run_name() for c in plain.cells] == [c.run_name() for c in mean.cells]
-    assert all(dict(c.eval) == {"sample": False} for c in mean.cells)
-    assert plain.out != mean.out
+def test_table2_sample_reuses_the_table2_runs():
+    plain, sampled = runner.make_plan("table2", seeds=(0,)), runner.make_plan("table2-sample", seeds=(0,))
+    assert [c.run_name() for c in plain.cells] == [c.run_name() for c in sampled.cells]
+    assert all(dict(c.eval) == {"sample": True} for c in sampled.cells)
+    assert all(c.eval == () for c in plain.cells)  # table2: the default evaluation, mean actions
+    assert plain.out != sampled.out
 
 
 def test_dt_reward_prefix_grid():

@@ -125,6 +125,31 @@ def test_bc_safe_samples_only_satisfying_episodes():
     assert set(ep[seqs.rows]) == set(np.flatnonzero(rl.satisfied))
 
 
+def test_weighted_sampling_follows_the_episode_weights():
+    from sdt.algos.sequences import robustness_weights
+
+    ds = synthetic_dataset(lengths=(10,) * 4, violation_rate=0.0, seed=5)
+    rl = relabel(ds, cache=False)
+    w = robustness_weights(np.array([-1.0, 0.0, 0.1, 0.3]), offset=0.3)
+    assert w == pytest.approx([1e-3, 0.3, 0.4, 0.6])
+    seqs = Sequences(ds, rl, Normalizer.fit(ds, rl), episode_weights=w)
+    rows = np.concatenate([seqs._draw(np.random.default_rng(s), 4000) for s in range(5)])
+    share = np.bincount(rows // 10, minlength=4) / rows.size
+    assert share == pytest.approx(w / w.sum(), abs=0.01)
+    with pytest.raises(ValueError, match="weights"):
+        Sequences(ds, rl, Normalizer.fit(ds, rl), episode_weights=np.zeros(4))
+
+
+def test_sdt_trains_weighted_by_default(tmp_path, tiny_data):
+    run = train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["sampling"] == {"weighted": True, "offset": 0.3}
+    run = train(_tiny_cfg(tmp_path / "off", steps=2, weighting="off"), data=tiny_data, progress=False)
+    assert json.loads((run / "config.json").read_text())["sampling"]["weighted"] is False
+    run = train(_tiny_cfg(tmp_path / "cdt", steps=2, algo="cdt"), data=tiny_data, progress=False)
+    assert json.loads((run / "config.json").read_text())["sampling"]["weighted"] is False
+
+
 def _tiny_cfg(tmp_path, **kw):
     return TrainConfig(task="BallRun", algo=kw.pop("algo", "sdt"), run_dir=str(tmp_path / "run"),
                        steps=kw.pop("steps", 12),
@@ -216,9 +241,13 @@ def test_safe_suffix_statistics_per_step():
     ds = SimpleNamespace(episode_starts=np.array([0, 3, 5]), episode_lengths=np.array([3, 2, 2]))
     stats = safe_suffix_stats(rl, ds)  # the unsafe episode is left out; inf is not a value
     assert stats == {"mean": [2.5, 2.0, 3.0], "max": [4.0, 2.0, 3.0]}
-    t = data_targets(rl, top=0.5, margin=0.75)
-    assert t["return"] == 30.0  # the best half of the satisfying episodes by return
-    assert t["suffix"] == pytest.approx(np.quantile([1.0, 4.0], 0.75))
+    t = data_targets(rl, top=0.5)
+    assert t["return"] == 30.0 and t["episodes"] == 1  # the best half of the satisfying episodes by return
+    assert t["suffix"] == 4.0  # ... and the suffix of those same episodes
+    many = SimpleNamespace(satisfied=np.ones(6, bool), episode_return=np.array([1.0, 2, 3, 4, 5, 6]),
+                           robustness=np.array([0.5, 0.4, 0.3, 0.004, 0.002, 0.03]))
+    t = data_targets(many, top=0.5)  # returns 4, 5, 6: median return 5, median suffix 0.004 -> floor
+    assert (t["return"], t["suffix"], t["episodes"]) == (5.0, 0.01, 3)
 
 
 def test_periodic_evaluation_is_logged(tmp_path, tiny_data):

@@ -30,14 +30,15 @@ class Algo:
     tokens: Tuple[str, ...]  # conditioning scalars, in token order (sdt.algos.conditioning.TOKENS)
     stochastic: bool = True  # tanh-Gaussian with entropy (Eq. 4) or deterministic MSE
     safe_only: bool = False  # train on the episodes that satisfy the specification only
+    weighted: bool = False  # draw episodes with weight ~ max(suffix_0 + c, eps) (the authors' SDT sampling)
     about: str = ""
 
 
 ALGOS: Dict[str, Algo] = {a.name: a for a in [
-    Algo("sdt", "transformer", ("suffix", "prefix", "rtg"), about="SDT (paper Section 4)"),
-    Algo("sdt-no-prefix", "transformer", ("suffix", "rtg"), about="SDT without the prefix token"),
-    Algo("sdt-no-suffix", "transformer", ("prefix", "rtg"), about="SDT without the suffix token"),
-    Algo("sdt-no-both", "transformer", ("rtg",), about="SDT without prefix and suffix tokens"),
+    Algo("sdt", "transformer", ("suffix", "prefix", "rtg"), weighted=True, about="SDT (paper Section 4)"),
+    Algo("sdt-no-prefix", "transformer", ("suffix", "rtg"), weighted=True, about="SDT without the prefix token"),
+    Algo("sdt-no-suffix", "transformer", ("prefix", "rtg"), weighted=True, about="SDT without the suffix token"),
+    Algo("sdt-no-both", "transformer", ("rtg",), weighted=True, about="SDT without prefix and suffix tokens"),
     Algo("bc-safe", "mlp", (), stochastic=False, safe_only=True, about="behaviour cloning of satisfying episodes"),
     # Conditioned baselines (paper Section 5, Tables 1-2).
     Algo("cdt", "transformer", ("rtg", "ctg"), about="CDT: return- and cost-to-go of the relabeled cost"),

@@ -67,10 +67,13 @@ class Sequences:
 
     `episodes` (optional boolean mask over episodes) restricts sampling, e.g. to the
     satisfying episodes for BC-safe.  A window ends at a uniformly drawn step and reaches
-    back up to K steps within the episode, left-padded as at evaluation time.
+    back up to K steps within the episode, left-padded as at evaluation time.  With
+    `episode_weights` (one non-negative number per episode) the step is drawn with
+    probability proportional to its episode's weight instead (see :func:`robustness_weights`).
     """
 
-    def __init__(self, dataset, relabeled, norm: Normalizer, episodes: Optional[np.ndarray] = None):
+    def __init__(self, dataset, relabeled, norm: Normalizer, episodes: Optional[np.ndarray] = None,
+                 episode_weights: Optional[np.ndarray] = None):
         self.norm = norm
         starts = np.asarray(dataset.episode_starts, dtype=np.int64)
         lengths = np.asarray(dataset.episode_lengths, dtype=np.int64)
@@ -93,9 +96,23 @@ class Sequences:
         if len(self.rows) == 0:
             msg = "no episodes to train on (e.g. BC-safe on a dataset without satisfying episodes)"
             raise DatasetError(msg)
+        self._cdf = None  # uniform over self.rows
+        if episode_weights is not None:
+            w = np.asarray(episode_weights, dtype=np.float64)[episode_of_step[self.rows]]
+            if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+                msg = "episode weights must be finite, non-negative and not all zero"
+                raise ValueError(msg)
+            self._cdf = np.cumsum(w) / w.sum()
+
+    def _draw(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """`batch` rows, uniform over the sampled steps or by episode weight."""
+        if self._cdf is None:
+            return self.rows[rng.integers(0, len(self.rows), size=batch)]
+        pick = np.searchsorted(self._cdf, rng.random(batch), side="right")
+        return self.rows[np.minimum(pick, len(self.rows) - 1)]
 
     def sample(self, rng: np.random.Generator, batch: int, K: int, tokens) -> Dict[str, torch.Tensor]:
-        end = self.rows[rng.integers(0, len(self.rows), size=batch)]  # (B,)
+        end = self._draw(rng, batch)  # (B,)
         idx = end[:, None] - np.arange(K - 1, -1, -1)[None, :]  # (B, K), oldest first
         valid = idx >= self.episode_start[end][:, None]
         idx = np.where(valid, idx, end[:, None])  # padding reads a real row, then is masked
@@ -110,7 +127,7 @@ class Sequences:
 
     def sample_transitions(self, rng: np.random.Generator, batch: int) -> Dict[str, torch.Tensor]:
         """(s, a, r, c', s', done) for value-based methods; c' is the relabeled cost."""
-        rows = self.rows[rng.integers(0, len(self.rows), size=batch)]
+        rows = self._draw(rng, batch)
         return {
             "states": torch.from_numpy(self.states[rows]),
             "actions": torch.from_numpy(self.actions[rows]),
@@ -123,10 +140,16 @@ class Sequences:
 
     def sample_steps(self, rng: np.random.Generator, batch: int, tokens) -> Dict[str, torch.Tensor]:
         """Single steps (K = 1) for MLP policies."""
-        rows = self.rows[rng.integers(0, len(self.rows), size=batch)]
+        rows = self._draw(rng, batch)
         cond = np.stack([self.cond[t][rows] for t in tokens], axis=1) if tokens else None
         return {
             "states": torch.from_numpy(self.states[rows]),
             "actions": torch.from_numpy(self.actions[rows]),
             "cond": None if cond is None else torch.from_numpy(cond.astype(np.float32)),
         }
+
+
+def robustness_weights(robustness: np.ndarray, offset: float, eps: float = 1e-3) -> np.ndarray:
+    """The authors' episode weights for SDT: max(rho_0 + offset, eps), rho_0 the episode's
+    suffix at t = 0 (its robustness): violating episodes are drawn less often, but never with weight 0."""
+    return np.maximum(np.asarray(robustness, dtype=np.float64) + float(offset), float(eps))

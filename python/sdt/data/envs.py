@@ -174,6 +174,7 @@ class SafetyEnv(gym.Wrapper):
         task_name: str,
         seed: int = 0,
         box_seconds_per_step: Optional[float] = None,
+        reset_noise: float = 0.0,
     ):
         super().__init__(env)
         u = env.unwrapped
@@ -190,6 +191,10 @@ class SafetyEnv(gym.Wrapper):
             msg = f"box_seconds_per_step must be >= 0, got {box_seconds_per_step!r}"
             raise ValueError(msg)
         self.box_seconds_per_step = float(box_seconds_per_step)
+        if not np.isfinite(reset_noise) or reset_noise < 0:
+            msg = f"reset_noise must be >= 0, got {reset_noise!r}"
+            raise ValueError(msg)
+        self.reset_noise = float(reset_noise) if self.kind == "run" else 0.0
         self._hazards = _HazardProbe(u) if self.kind == "reach" else None
         self._moving = [ob for ob in u.obstacles if ob.movement.lower() != "static"]
         for ob in self._moving:
@@ -216,6 +221,8 @@ class SafetyEnv(gym.Wrapper):
         self._prepare_reset(u)
         with _seeded_global_rngs(global_seed):
             obs, info = self.env.reset()
+        if self.reset_noise > 0:
+            obs = self._shift_start(u, rng.uniform(-self.reset_noise, self.reset_noise, size=2))
         self._goals_reached = 0
         info = dict(info)
         info["episode_index"] = episode
@@ -245,6 +252,15 @@ class SafetyEnv(gym.Wrapper):
         bc, body = u.bc, u.agent.body_id
         for joint in range(bc.getNumJoints(body)):
             bc.setJointMotorControl2(body, joint, bc.VELOCITY_CONTROL, targetVelocity=0, force=0)
+
+    @staticmethod
+    def _shift_start(u, offset_xy) -> np.ndarray:
+        """Run only: move the start by ``offset_xy`` metres (its own start varies by 1 cm)."""
+        xyz = np.asarray(u.agent.get_position(), dtype=np.float64)
+        xyz[:2] += offset_xy
+        u.agent.set_position(xyz)
+        u.task.old_potential = u.task.calculate_task_potential()  # the reward's progress baseline
+        return u.get_observation()
 
     @staticmethod
     def _goal_xy(u) -> np.ndarray:
@@ -322,14 +338,17 @@ def _resolve_env_id(task_name: str) -> str:
         raise
 
 
-def make_env(task_name: str, seed: int = 0, *, box_seconds_per_step: Optional[float] = None) -> SafetyEnv:
+def make_env(task_name: str, seed: int = 0, *, box_seconds_per_step: Optional[float] = None,
+             reset_noise: float = 0.0) -> SafetyEnv:
     """Build a reproducible environment for one task.
 
     ``task_name``: ``"BallRun"``, ``"ball-run"``, ``"SafetyBallRun-v0"``, ... (see
     :func:`sdt.tasks.get_task`).  ``seed``: non-negative integer; episode k after
     ``reset(seed=seed)`` is always the same episode.  ``box_seconds_per_step``:
     seconds of box motion per env step (Reach only; default: the env's simulated
-    ``dt``; 0 freezes the box).
+    ``dt``; 0 freezes the box).  ``reset_noise``: Run only, a seeded uniform offset of
+    up to this many metres in x and y of the start (the env's own varies by 1 cm), so
+    that a deterministic policy meets different initial states.
 
     The returned env has the gym ``TimeLimit`` of the registration
     (``env.spec.max_episode_steps``).
@@ -340,7 +359,8 @@ def make_env(task_name: str, seed: int = 0, *, box_seconds_per_step: Optional[fl
     with _seeded_global_rngs(_PRIME_SEED), _real_std_streams():
         env = gym.make(env_id)
     try:
-        wrapped = SafetyEnv(env, task_name, seed=seed, box_seconds_per_step=box_seconds_per_step)
+        wrapped = SafetyEnv(env, task_name, seed=seed, box_seconds_per_step=box_seconds_per_step,
+                            reset_noise=reset_noise)
     except Exception:
         env.close()
         raise

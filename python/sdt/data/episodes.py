@@ -116,8 +116,9 @@ class Worker:
     """The environments of one task in one process: by slot (lock-step episodes) and
     by seed (whole-episode jobs, ``env(seed)``)."""
 
-    def __init__(self, task_name: str):
+    def __init__(self, task_name: str, reset_noise: float = 0.0):
         self.task = get_task(task_name)
+        self.reset_noise = reset_noise  # for the slot envs (evaluation), see make_env
         self.slots: Dict[int, object] = {}
         self._by_seed: Dict[int, object] = {}
         self.cache: Dict[object, object] = {}  # for jobs: e.g. loaded behaviour policies
@@ -137,7 +138,7 @@ class Worker:
             if slot not in self.slots:
                 from .envs import make_env
 
-                self.slots[slot] = make_env(self.task.name, seed)
+                self.slots[slot] = make_env(self.task.name, seed, reset_noise=self.reset_noise)
             obs, _ = self.slots[slot].reset(seed=seed, options={"episode_index": episode})
             out.append(obs)
         return out
@@ -154,8 +155,8 @@ class Worker:
             env.close()
 
 
-def _serve(conn, task_name: str) -> None:
-    worker = Worker(task_name)
+def _serve(conn, task_name: str, reset_noise: float) -> None:
+    worker = Worker(task_name, reset_noise)
     try:
         while True:
             cmd, arg = conn.recv()
@@ -183,17 +184,17 @@ class EnvPool:
     ``start``: the multiprocessing start method (``spawn``: safe beside torch threads;
     ``fork``: fast, for collection)."""
 
-    def __init__(self, task_name: str, workers: int, slots: int = 0, start: str = "spawn"):
+    def __init__(self, task_name: str, workers: int, slots: int = 0, start: str = "spawn", reset_noise: float = 0.0):
         self.task_name = task_name
         self.workers = max(0, int(workers))
         if slots:
             self.workers = max(1, min(self.workers, slots))
-        self.local = Worker(task_name) if self.workers == 0 else None
+        self.local = Worker(task_name, reset_noise) if self.workers == 0 else None
         self.conns, self.procs = [], []
         ctx = mp.get_context(start if start in mp.get_all_start_methods() else "spawn")
         for _ in range(self.workers):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_serve, args=(child, task_name), daemon=True)
+            p = ctx.Process(target=_serve, args=(child, task_name, reset_noise), daemon=True)
             p.start()
             child.close()
             self.conns.append(parent)

@@ -235,6 +235,12 @@ class Task:
     dsrl_reward_range: Optional[Tuple[float, float]] = None  #: DSRL dataset min/max return
     dsrl_max_cost: Optional[float] = None  #: DSRL dataset max episode cost
 
+    @property
+    def sample_offset(self) -> float:
+        """c of the authors' robustness-weighted trajectory sampling (weight ~ max(suffix_0 + c, eps)):
+        0.3 on Run and 0.15 on Circle as in their code; Reach, which they do not list, takes Circle's."""
+        return 0.3 if self.kind == "run" else 0.15
+
     # ---------------------------------------------------------------- specs
 
     def spec_for(self, variant: str = "default", alpha_b: float = 1.0, alpha_v: float = 1.0) -> str:

@@ -41,10 +41,11 @@ def alignment_sweep(run, suffixes: Optional[Sequence[float]] = None, returns: Op
     out.mkdir(parents=True, exist_ok=True)
     cells = []
     n_parallel = max(1, min(episodes, 8 * workers))
-    with EnvPool(task.name, n_parallel, workers) as pool:
+    base = EvalConfig(workers=workers)
+    with EnvPool(task.name, workers, slots=n_parallel, reset_noise=base.reset_noise) as pool:
         for R in returns:
             for S in suffixes:
-                cfg = replace(EvalConfig(), target_return=float(R), target_suffix=float(S), workers=workers)
+                cfg = replace(base, target_return=float(R), target_suffix=float(S))
                 recs = []
                 for seed in seeds:
                     for start in range(0, episodes, n_parallel):

@@ -40,14 +40,15 @@ def _cells(tasks, methods, seeds, algo_of=lambda m: m, train=lambda m, t: (), ev
 
 
 def grid_table2(seeds):
+    """Paper Table 2, evaluated as the authors' code does: the policy's mean action."""
     non_reach = [t for t in ALL_TASKS if t not in REACH_TASKS]
     return _cells(non_reach, TABLE2_METHODS, seeds) + _cells(REACH_TASKS, COST_FREE, seeds)
 
 
-def grid_table2_mean(seeds):
-    """table2's runs evaluated with the policy's mean action (OSRL's evaluation) instead of
-    a sampled one (Algorithm 1): the same training runs, evaluation only."""
-    return [replace(c, eval=(("sample", False),)) for c in grid_table2(seeds)]
+def grid_table2_sample(seeds):
+    """table2's runs evaluated with sampled actions (Algorithm 1 as written): the same
+    training runs, evaluation only."""
+    return [replace(c, eval=(("sample", True),)) for c in grid_table2(seeds)]
 
 
 def grid_ablation_tokens(seeds):
@@ -81,7 +82,7 @@ def grid_predicate_scaling(seeds):
 
 GRIDS: Dict[str, Callable] = {
     "table2": grid_table2,
-    "table2-mean": grid_table2_mean,
+    "table2-sample": grid_table2_sample,
     "ablation-tokens": grid_ablation_tokens,
     "ablation-suffix": grid_ablation_suffix,
     "predicate-scaling": grid_predicate_scaling,

@@ -8,6 +8,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..evaluate import distinct_trajectories
 from ..io import atomic_path, atomic_write_bytes
 from ..scales import get_scale
 from .grids import ALL_TASKS, PREDICATE_SCALES, RUN_TASKS
@@ -39,6 +40,7 @@ def _stats(episodes: List[dict]) -> dict:
         v = np.array([float(e[key]) for e in episodes])
         out[name] = float(v.mean())
         out[f"{name}_std"] = float(v.std())
+    out["trajectories"] = distinct_trajectories(episodes)
     return out
 
 
@@ -82,12 +84,16 @@ def _paper_text(task: str, method: str) -> str:
 
 def table_markdown(rows: Dict[str, dict], title: str, paper: Callable[[str], str]) -> str:
     safe, best = mark_safe(rows)
+    per_task = all("trajectories" in r for r in rows.values())  # family averages have none
+    traj_head, traj_rule = (" trajectories / episodes |", "---|") if per_task else ("", "")
     lines = [f"#### {title}", "",
-             "| method | reward | cost | rate | safe | paper (reward / cost / rate) |", "|---|---|---|---|---|---|"]
+             f"| method | reward | cost | rate |{traj_head} safe | paper (reward / cost / rate) |",
+             f"|---|---|---|---|{traj_rule}---|---|"]
     for m, r in rows.items():
         name = f"**{m}**" if m == best else m
         flag = "safe" if m in safe else ("(reference)" if m == "bc-safe" else "")
-        lines.append(f"| {name} | {_cell_text(r)} | {flag} | {paper(m)} |")
+        traj = f" {r['trajectories']} / {r['episodes']} |" if per_task else ""
+        lines.append(f"| {name} | {_cell_text(r)} |{traj} {flag} | {paper(m)} |")
     return "\n".join(lines)
 
 
