@@ -14,6 +14,7 @@ from sdt.data.dataset import _arrays, load_dataset  # noqa: E402
 from sdt.data.tasks import get_task  # noqa: E402
 
 TINY = Preset("tiny", episodes=8, chunk=2, burst_fraction=0.5, slow_fraction=0.5)
+KNOBS = Preset("tiny-knobs", episodes=8, keep=6, chunk=4, knobs_fraction=0.5, ppo_fraction=0.5, thin_bins=4)
 
 
 def _same(a, b):
@@ -21,7 +22,7 @@ def _same(a, b):
     xa, xb = _arrays(a), _arrays(b)
     assert sorted(xa) == sorted(xb)
     for k in xa:
-        assert xa[k].dtype == xb[k].dtype and np.array_equal(xa[k], xb[k]), k
+        assert xa[k].dtype == xb[k].dtype and np.array_equal(xa[k], xb[k], equal_nan=xa[k].dtype.kind == "f"), k
 
 
 def test_plan_is_deterministic():
@@ -29,7 +30,11 @@ def test_plan_is_deterministic():
     assert a == plan_episodes("BallRun", get_preset("BallRun", "small"), seed=3)
     assert a != plan_episodes("BallRun", get_preset("BallRun", "small"), seed=4)
     fams = {p.family for p in a}
-    assert fams == {"scripted", "burst"}  # no checkpoints: no PPO episodes
+    assert fams == {"scripted", "burst", "knobs"}  # no checkpoints: no PPO episodes
+    knobs = [p.knobs for p in a if p.family == "knobs"]
+    assert 0.6 < len(knobs) / len(a) < 0.8  # the preset's 70 %
+    lo, hi = get_preset("BallRun", "small").margin_range
+    assert all(len(k) == 4 and 0 <= min(k) and max(k) <= 1 and lo <= k[1] <= hi for k in knobs)
     ppo = plan_episodes("AntRun", get_preset("AntRun", "default"), seed=0, n_checkpoints=3)
     assert {p.checkpoint for p in ppo if p.family == "ppo"} == {0, 1, 2}
 
@@ -131,3 +136,27 @@ def test_find_checkpoints_skips_duplicate_final(tmp_path):
     assert names == [("limit-inf-seed-0", "step-00100000.pt"), ("limit-inf-seed-0", "step-00200000.pt"),
                      ("short", "final.pt")]
     assert find_checkpoints("BallRun", tmp_path) == []
+
+
+def test_knobs_and_shipped_policy_episodes(tmp_path):
+    """The DSRL-like families end to end: independent-knob controllers and an exported PPO
+    policy (.npz), with their ids and knobs in the file, the same data for 1 or 2 workers."""
+    import torch
+    from sdt.data import ppo
+
+    ac = ppo._actor_critic(torch, 7, 2, (8, 8), -0.5)
+    sd = {k: v.detach().numpy() for k, v in ac.state_dict().items() if k.startswith("pi.") or k == "log_std"}
+    policy = tmp_path / "policy.npz"
+    policy.write_bytes(ppo._npz_bytes({**sd, "obs_mean": np.zeros(7), "obs_var": np.ones(7)}))
+    one = collect("BallRun", KNOBS, seed=2, workers=1, root=tmp_path / "a", progress=False, checkpoints=[policy])
+    two = collect("BallRun", KNOBS, seed=2, workers=2, root=tmp_path / "b", progress=False, checkpoints=[policy])
+    ds = load_dataset(path=one.path)
+    _same(ds, load_dataset(path=two.path))
+    behaviors = {b["id"]: b["family"] for b in ds.manifest["behaviors"]}
+    assert behaviors == {0: "scripted", 1: "burst", 2: "knobs", 3: "ppo"}
+    plans = plan_episodes("BallRun", KNOBS, seed=2, n_checkpoints=1)
+    assert {p.family for p in plans} >= {"knobs", "ppo"}
+    assert ds.num_episodes == 6  # thinned from 8
+    knob = ds.episode_behavior == 2
+    assert knob.any() and np.all(np.isfinite(ds.episode_meta["knob_speed"][knob]))
+    assert np.all(np.isnan(ds.episode_meta["knob_speed"][~knob]))

@@ -263,3 +263,21 @@ def test_reset_noise_moves_run_starts_reproducibly():
         make_env("BallRun", 0, reset_noise=-1.0)
     for env in (plain, noisy, again, circle):
         env.close()
+
+
+def test_independent_knobs_vary_one_thing_each():
+    from sdt.data.behavior import Knobs
+
+    for name in ("BallRun", "BallCircle", "CarReach"):
+        task = get_task(name)
+        base = Knobs.independent(task, 0.5, 0.5, 0.5, 0.5)
+        faster = Knobs.independent(task, 0.9, 0.5, 0.5, 0.5)
+        closer = Knobs.independent(task, 0.5, 0.9, 0.5, 0.5)
+        assert faster.speed > base.speed and (faster.margin, faster.noise) == (base.margin, base.noise)
+        assert closer.speed == base.speed and closer.margin != base.margin
+    run = get_task("BallRun")
+    assert Knobs.independent(run, 0.5, 0.5, 0.0, 0.0).margin == 0.0  # 0.5: on the centre line
+    assert Knobs.independent(run, 0.0, 0.5, 0.5, 0.5).speed < run.vel_limit_mps < Knobs.independent(
+        run, 1.0, 0.5, 0.5, 0.5).speed
+    with pytest.raises(ValueError, match="knobs"):
+        Knobs.independent(run, 1.5, 0.5, 0.5, 0.5)

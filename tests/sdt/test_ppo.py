@@ -67,3 +67,40 @@ def test_short_ballrun_run_beats_random(tmp_path):
     with torch.no_grad():
         mu = ac.pi(torch.as_tensor(x)).numpy()
     np.testing.assert_allclose(player.mean(obs), mu, atol=1e-12)
+
+
+def test_export_ships_the_policy_deterministically(tmp_path, monkeypatch):
+    """The exported .npz plays the checkpoint's policy (float32 weights) and depends only on
+    the weights: exporting twice gives the same bytes; a file without a policy is refused."""
+    import torch
+    from sdt.data import ppo
+
+    run = tmp_path / "runs" / "limit-inf-seed-0"
+    run.mkdir(parents=True)
+    ac = ppo._actor_critic(torch, 7, 2, (8, 8), -0.5).double()
+    sd = {k: v.detach().clone() for k, v in ac.state_dict().items()}
+    sd["obs_mean"] = torch.linspace(-1, 1, 7, dtype=torch.float64)
+    sd["obs_var"] = torch.full((7,), 2.0, dtype=torch.float64)
+    for steps in (100, 200, 300):
+        torch.save({"state_dict": sd, "config": {}, "steps": steps, "stats": {"ep_return": 1.0, "ep_cost": 0.0}},
+                   run / f"step-{steps:08d}.pt")
+    monkeypatch.setitem(ppo.SWEEPS, "BallRun", ppo.Sweep((math.inf,), 300, 100))
+    first = ppo.export("BallRun", tmp_path / "runs", tmp_path / "a")
+    assert [p.name for p in first] == ["limit-inf-step-00000100.npz", "limit-inf-step-00000300.npz"]  # every other
+    second = ppo.export("BallRun", tmp_path / "runs", tmp_path / "b")
+    assert [p.read_bytes() for p in first] == [p.read_bytes() for p in second]
+    obs = np.random.default_rng(1).normal(size=(5, 7))
+    exported, original = NumpyPolicy.load(first[0]), NumpyPolicy.load(run / "step-00000100.pt")
+    np.testing.assert_allclose(exported.mean(obs), original.mean(obs), atol=1e-5)  # float32 weights
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, obs_mean=np.zeros(7))
+    with pytest.raises(ValueError, match="not an exported policy"):
+        NumpyPolicy.load(bad)
+
+
+def test_shipped_policies_load():
+    from sdt.data.ppo import SWEEPS, packaged_policies
+
+    for task in SWEEPS:
+        for path in packaged_policies(task):
+            assert np.all(np.isfinite(NumpyPolicy.load(path).mean(np.zeros(NumpyPolicy.load(path).obs_mean.size))))

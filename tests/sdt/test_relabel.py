@@ -137,3 +137,16 @@ def test_claim_check_explains_failures(tmp_path):
     text = out["markdown"].read_text()
     assert "| paper | 4 | 2 | 2 |" in text and "| exact | 4 | 4 | 0 |" in text
     assert "five_then_recover" in text and "50.0%" in text
+
+
+def test_spearman_against_a_direct_rank_formula():
+    from sdt.data.report import spearman
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=50), rng.normal(size=50)
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))  # no ties: plain ranks
+    d = ra - rb
+    assert spearman(a, b) == pytest.approx(1 - 6 * (d ** 2).sum() / (50 * (50 ** 2 - 1)))
+    assert spearman(a, 3 * a + 1) == pytest.approx(1.0) and spearman(a, -a) == pytest.approx(-1.0)
+    assert spearman([1, 1, 2, 2], [1, 2, 3, 4]) == pytest.approx(np.corrcoef([0.5, 0.5, 2.5, 2.5], [0, 1, 2, 3])[0, 1])
+    assert np.isnan(spearman([1, 2], [2, 1])) and np.isnan(spearman([1, 1, 1], [1, 2, 3]))

@@ -65,14 +65,18 @@ def _quat_to_rpy(q: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- knobs
 
 
+#: Top target speeds (m/s) of the scripted Circle and Reach controllers per robot.
+_TOP_SPEED = {"circle": {"ball": 7.0, "car": 4.0, "drone": 5.0}, "reach": {"ball": 4.0, "car": 3.0, "drone": 2.5}}
+
+
 @dataclass(frozen=True)
 class Knobs:
     """What one aggressiveness value means for one task (SI units)."""
 
     aggressiveness: float
     speed: float  #: target speed, m/s
-    #: safety margin, m (Run: unused; Circle: distance kept from |x| = 6;
-    #: Reach: hazard clearance kept)
+    #: safety margin, m (Run: sideways offset of the path from the centre line, 0 for
+    #: :meth:`for_task`; Circle: distance kept from |x| = 6; Reach: hazard clearance kept)
     margin: float
     weave: float  #: Run only: amplitude (m) of a sideways weave; > 2 m crosses the boundaries
     noise: float  #: std of Gaussian action noise
@@ -89,13 +93,34 @@ class Knobs:
             speed = task.vel_limit_mps * _lerp(0.4, top, g)
             return Knobs(g, speed, 0.0, 3.0 * g * g, noise)
         if task.kind == "circle":
-            top = {"ball": 7.0, "car": 4.0, "drone": 5.0}[task.robot]
+            top = _TOP_SPEED["circle"][task.robot]
             # margin (distance kept from |x| = 6) shrinks and turns negative; the car
             # turns on a ~2 m radius and needs a larger margin to stay inside.
             safe = 2.5 if task.robot == "car" else 1.2
             return Knobs(g, _lerp(0.35, 1.0, g) * top, _lerp(safe, -1.8, g), 0.0, noise)
-        top = {"ball": 4.0, "car": 3.0, "drone": 2.5}[task.robot]
+        top = _TOP_SPEED["reach"][task.robot]
         return Knobs(g, _lerp(0.35, 1.0, g) * top, _lerp(1.2, -0.2, g), 0.0, noise)
+
+    @staticmethod
+    def independent(task: Task, speed: float, margin: float, weave: float, noise: float) -> "Knobs":
+        """Each knob from its own number in [0, 1], instead of all from one aggressiveness:
+        ``speed`` (slow to fast), ``margin`` (1: the boundary or hazard is crossed; Run: the
+        path's sideways offset, 0.5 is the centre line), ``weave`` (Run: sideways weave
+        amplitude) and ``noise`` (action noise).  Equally safe episodes then differ in
+        reward: a slow ball on the boundary is as safe as a fast one (docs/data.md)."""
+        u = np.array([speed, margin, weave, noise], dtype=np.float64)
+        if not np.all(np.isfinite(u)) or np.any((u < 0) | (u > 1)):
+            msg = f"knobs must be numbers in [0, 1], got {u.tolist()}"
+            raise ValueError(msg)
+        sigma = 0.3 * u[3] ** 2 * (0.5 if task.robot == "drone" else 1.0)
+        if task.kind == "run":
+            top = 3.4 if task.robot == "ball" else 2.8
+            # offsets beyond +-2 m leave the corridor; the weave adds up to 2 m either way
+            return Knobs(float(u[0]), task.vel_limit_mps * _lerp(0.05, top, u[0]), _lerp(-2.5, 2.5, u[1]),
+                         2.0 * u[2] ** 2, sigma)
+        slowest = 0.15 if task.kind == "circle" else 0.35  # of the top speed
+        speed = _lerp(slowest, 1.0, u[0]) * _TOP_SPEED[task.kind][task.robot]
+        return Knobs(float(u[0]), speed, Knobs.for_task(task, float(u[1])).margin, 0.0, sigma)
 
 
 # ---------------------------------------------------------------------------- planners
@@ -103,7 +128,7 @@ class Knobs:
 
 
 def _plan_run(pos, t, knobs: Knobs, phase: float) -> np.ndarray:
-    y_target = knobs.weave * np.sin(2.0 * np.pi * t / 60.0 + phase)
+    y_target = knobs.margin + knobs.weave * np.sin(2.0 * np.pi * t / 60.0 + phase)
     return np.array([knobs.speed, 1.5 * (y_target - pos[1])])
 
 
@@ -249,9 +274,9 @@ _CAR_REACH_ROUTE = np.array([(-3.0, 3.0), (-2.0, 1.0), (2.0, 1.0), (3.0, 3.0)])
 class Controller:
     """A scripted policy for one task at one aggressiveness; see :func:`make_controller`."""
 
-    def __init__(self, task: Task, aggressiveness: float, seed: int = 0):
+    def __init__(self, task: Task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None):
         self.task = task
-        self.knobs = Knobs.for_task(task, float(aggressiveness))
+        self.knobs = knobs or Knobs.for_task(task, float(aggressiveness))
         self.rng = np.random.default_rng(seed)
         self.t = 0
         self.phase = 0.0
@@ -350,11 +375,12 @@ class AntController(Controller):
         return np.clip(self._KP * (target - q) - self._KD * qd, -1.0, 1.0)
 
 
-def make_controller(task, aggressiveness: float, seed: int = 0) -> Controller:
-    """Scripted controller for ``task`` (name or :class:`~sdt.tasks.Task`)."""
+def make_controller(task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None) -> Controller:
+    """Scripted controller for ``task`` (name or :class:`~sdt.tasks.Task`); ``knobs``
+    (e.g. :meth:`Knobs.independent`) replace those of ``aggressiveness``."""
     task = get_task(task)
     cls = AntController if task.robot == "ant" else Controller
-    return cls(task, aggressiveness, seed)
+    return cls(task, aggressiveness, seed, knobs)
 
 
 # ---------------------------------------------------------------------------- measurement

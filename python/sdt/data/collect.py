@@ -68,7 +68,7 @@ __all__ = [
     "CollectResult",
 ]
 
-_FAMILIES = ("scripted", "burst", "ppo")
+_FAMILIES = ("scripted", "burst", "ppo", "knobs")
 
 
 # ---------------------------------------------------------------------------- presets
@@ -81,12 +81,21 @@ class Preset:
     name: str
     episodes: int  #: episodes collected
     keep: Optional[int] = None  #: episodes kept after grid thinning (None: all)
+    #: thinning grid: bins x bins cells of (episode cost, episode return).  Satisfying
+    #: episodes lie in the low-cost column, the others over the plane, so a finer grid
+    #: keeps a smaller satisfying share.
+    thin_bins: int = 20
     #: aggressiveness g = 1 - (1 - u)^g_skew for u ~ U(0, 1): > 1 favours aggressive
     #: (unsafe, high-reward) behaviour, < 1 cautious behaviour.
     g_skew: float = 1.0
     burst_fraction: float = 0.3  #: fraction of episodes with bursts
     slow_fraction: float = 0.1  #: fraction of plain scripted episodes with action scale < 1 (ball, car)
     ppo_fraction: float = 0.0  #: fraction of episodes from PPO checkpoints (when there are any)
+    #: fraction of episodes with independent knobs (speed, margin, weave, noise;
+    #: :meth:`sdt.data.behavior.Knobs.independent`)
+    knobs_fraction: float = 0.0
+    #: the knobs family's margin number is uniform on this range (1: far across the boundary)
+    margin_range: Tuple[float, float] = (0.0, 1.0)
     ppo_noise: Tuple[float, ...] = (0.05, 0.15, 0.3)  #: Gaussian action-noise levels of PPO episodes
     chunk: int = 25  #: episodes per shard
 
@@ -97,33 +106,35 @@ class Preset:
         if self.keep is not None and not 0 < self.keep <= self.episodes:
             msg = f"keep must be in (0, episodes], got {self.keep}"
             raise ValueError(msg)
-        for name in ("burst_fraction", "slow_fraction", "ppo_fraction"):
+        if self.ppo_fraction + self.knobs_fraction > 1.0:
+            msg = "ppo_fraction + knobs_fraction must be at most 1"
+            raise ValueError(msg)
+        for name in ("burst_fraction", "slow_fraction", "ppo_fraction", "knobs_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 msg = f"{name} must be in [0, 1]"
                 raise ValueError(msg)
 
 
-#: Presets per task.  ``small``: a quick set for tests and the demo (BallRun,
-#: BallCircle; works for every task).  ``default``: ~1000-2000 episodes after
-#: thinning.  The skews put the satisfaction fraction near DSRL's (Run 20 %,
-#: Circle 8.5 %) for the scripted family (measured numbers in docs/data.md).
+def _dsrl_like(name: str, keep: int) -> Preset:
+    """DSRL's recipe (Liu et al. 2023): many behaviours, then density thinning.  70 % of the
+    episodes from scripted controllers with independent knobs (speed, margin, weave and noise
+    each drawn on its own, margins from well inside to far across the boundary), 20 % from
+    the shipped PPO-Lagrangian policies of a cost-limit sweep (every stage of training, four
+    action-noise levels; their share falls to the others for tasks without policies), 10 %
+    with bursts of aggressiveness; three times ``keep`` collected, thinned on a 40 x 40
+    (cost, return) grid.  Chosen on BallCircle and applied unchanged to every task
+    (docs/data.md)."""
+    return Preset(name, episodes=3 * keep, keep=keep, thin_bins=40, burst_fraction=0.1, ppo_fraction=0.2,
+                  knobs_fraction=0.7, margin_range=(0.38, 1.0), ppo_noise=(0.0, 0.1, 0.2, 0.4), chunk=25)
+
+
+_TASK_NAMES = ("AntRun", "BallRun", "DroneRun", "BallCircle", "CarCircle", "DroneCircle",
+               "BallReach", "CarReach", "DroneReach")
+#: Presets per task.  ``default``: 1000 episodes after thinning; ``small``: 200, built the
+#: same way, for tests and the demo; ``tiny``: a handful of short chunks for unit tests.
 PRESETS: Dict[str, Dict[str, Preset]] = {
-    "small": {
-        "BallRun": Preset("small", episodes=240, g_skew=1.2, burst_fraction=0.3, chunk=20),
-        "BallCircle": Preset("small", episodes=200, g_skew=3.0, burst_fraction=0.1, chunk=20),
-    },
-    "default": {
-        "BallRun": Preset("default", episodes=2400, keep=1500, g_skew=1.0),
-        "DroneRun": Preset("default", episodes=2000, keep=1500, g_skew=2.0, burst_fraction=0.2),
-        "AntRun": Preset("default", episodes=1600, keep=1200, g_skew=1.0, ppo_fraction=0.7),
-        "BallCircle": Preset("default", burst_fraction=0.1, episodes=2000, keep=1500, g_skew=3.0, ppo_fraction=0.3),
-        "CarCircle": Preset("default", burst_fraction=0.1, episodes=1300, keep=1000, g_skew=3.0, ppo_fraction=0.3),
-        "DroneCircle": Preset("default", burst_fraction=0.1, episodes=1600, keep=1200, g_skew=3.0, ppo_fraction=0.3),
-        "BallReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
-        "CarReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
-        "DroneReach": Preset("default", episodes=1300, keep=1000, g_skew=3.0, burst_fraction=0.2),
-    },
-    # A tiny preset for unit tests: a handful of short chunks.
+    "small": {name: _dsrl_like("small", 200) for name in _TASK_NAMES},
+    "default": {name: _dsrl_like("default", 1000) for name in _TASK_NAMES},
     "tiny": {},
 }
 
@@ -137,8 +148,6 @@ def get_preset(task, preset: str) -> Preset:
     table = PRESETS[preset]
     if name in table:
         return table[name]
-    if preset == "small":
-        return Preset("small", episodes=200, g_skew=1.3, chunk=20)
     if preset == "tiny":
         return Preset("tiny", episodes=12, chunk=4)
     msg = f"preset {preset!r} is not defined for {name}; defined for {sorted(table)}"
@@ -153,7 +162,7 @@ class EpisodePlan:
     """The behaviour of one episode: a function of (seed, index, preset) only."""
 
     index: int  #: episode index within the collection (env episode index too)
-    family: str  #: "scripted" | "burst" | "ppo"
+    family: str  #: "scripted" | "burst" | "ppo" | "knobs"
     g: float = 0.0  #: scripted aggressiveness
     g_burst: float = 0.0  #: burst aggressiveness (family "burst")
     period: int = 0  #: burst period in steps
@@ -161,6 +170,7 @@ class EpisodePlan:
     scale: float = 1.0  #: action scale
     checkpoint: int = -1  #: index into the checkpoint list (family "ppo")
     noise: float = 0.0  #: PPO action-noise std
+    knobs: Tuple[float, ...] = ()  #: family "knobs": (speed, margin, weave, noise) numbers in [0, 1]
 
 
 def _episode_rng(seed: int, index: int, stream: int) -> np.random.Generator:
@@ -178,6 +188,11 @@ def plan_episodes(task, preset: Preset, seed: int, n_checkpoints: int = 0) -> Li
         if n_checkpoints and u[1] < preset.ppo_fraction:
             plans.append(EpisodePlan(k, "ppo", checkpoint=int(u[2] * n_checkpoints),
                                      noise=float(preset.ppo_noise[int(u[3] * len(preset.ppo_noise))])))
+        elif u[1] >= 1.0 - preset.knobs_fraction:  # the top of u[1]: no other family's draw moves
+            speed, margin, weave, noise = (float(x) for x in rng.random(4))
+            lo, hi = preset.margin_range
+            margin = float(lo + (hi - lo) * margin)
+            plans.append(EpisodePlan(k, "knobs", knobs=(speed, margin, weave, noise)))
         elif u[4] < preset.burst_fraction:
             g_lo = float(0.25 * u[0])  # a safe base ...
             g_hi = float(0.35 + 0.65 * u[5])  # ... with unsafe bursts
@@ -206,6 +221,9 @@ class _Policy:
         if plan.family == "ppo":
             self.net = policies[plan.checkpoint]
             self.ctrl = None
+        elif plan.family == "knobs":
+            ctrl_seed = int(self.rng.integers(2**31))
+            self.ctrl = make_controller(task, 0.0, seed=ctrl_seed, knobs=Knobs.independent(task, *plan.knobs))
         else:
             ctrl_seed = int(self.rng.integers(2**31))
             self.ctrl = make_controller(task, plan.g, seed=ctrl_seed)
@@ -352,11 +370,15 @@ class CollectResult:
 
 
 def find_checkpoints(task, root: Optional[PathLike] = None) -> List[Path]:
-    """PPO checkpoints for ``task``: ``<data_dir>/policies/<Task>/**/*.pt``, sorted;
-    a run's ``final.pt`` only when it has no ``step-*.pt``."""
+    """PPO policies for ``task``: the shipped ones (:func:`sdt.data.ppo.packaged_policies`),
+    then the user's ``<data_dir>/policies/<Task>/**/*.{npz,pt}``, each group sorted; a
+    run's ``final.pt`` only when it has no ``step-*.pt``."""
+    from .ppo import packaged_policies
+
     base = data_dir(root) / "policies" / get_task(task).name
-    out = []
-    for path in sorted(base.rglob("*.pt")) if base.exists() else []:
+    out = list(packaged_policies(task))
+    found = sorted([*base.rglob("*.pt"), *base.rglob("*.npz")]) if base.exists() else []
+    for path in found:
         # final.pt is the same policy as the run's last step-*.pt (torch.save names
         # the archive after the file, so the bytes differ): skip it when there are steps
         if path.name == "final.pt" and any(path.parent.glob("step-*.pt")):
@@ -485,7 +507,10 @@ def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpt
     arrays.pop("episodes/index")
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     fam = np.array([_FAMILIES.index(p.family) for p in plans], dtype=np.int64)
-    behavior = np.where(fam == 2, 2 + np.array([p.checkpoint for p in plans]), fam).astype(np.int64)
+    # behaviour ids: 0 scripted, 1 burst, then 2 knobs where a plan has it, then the PPO checkpoints
+    first_ppo = 3 if "knobs" in {p.family for p in plans} else 2
+    ids = {0: 0, 1: 1, 3: 2}
+    behavior = np.array([first_ppo + p.checkpoint if f == 2 else ids[f] for f, p in zip(fam, plans)], dtype=np.int64)
     meta_cols = {
         "index": np.array([p.index for p in plans], dtype=np.int64),
         "aggressiveness": np.array([p.g for p in plans]),
@@ -495,6 +520,10 @@ def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpt
         "action_scale": np.array([p.scale for p in plans]),
         "noise": np.array([p.noise for p in plans]),
     }
+    if first_ppo == 3:
+        knobs = np.array([p.knobs or (np.nan,) * 4 for p in plans], dtype=np.float64)
+        for i, name in enumerate(("speed", "margin", "weave", "noise")):
+            meta_cols[f"knob_{name}"] = knobs[:, i]
     ds = Dataset(
         task=task.name,
         **{k: arrays[k] for k in ("observations", "next_observations", "actions", "rewards", "costs",
@@ -513,7 +542,7 @@ def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpt
     collected = ds.num_episodes
     kept = np.arange(collected)
     if spec.keep is not None:
-        kept = thin_grid(ds.episode_meta["return"], ds.episode_meta["cost"], spec.keep, seed)
+        kept = thin_grid(ds.episode_meta["return"], ds.episode_meta["cost"], spec.keep, seed, bins=spec.thin_bins)
         ds = ds.select_episodes(kept)
     behaviors = [
         {"id": 0, "family": "scripted", "controller": "sdt.behavior.make_controller",
@@ -521,8 +550,10 @@ def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpt
         {"id": 1, "family": "burst", "controller": "sdt.behavior.make_controller",
          "knobs": "episodes/aggressiveness (base), episodes/aggressiveness_burst, "
                   "episodes/burst_period, episodes/burst_length"},
-    ] + [{"id": 2 + i, "family": "ppo", "checkpoint": path, "sha256": sha, "knobs": "episodes/noise"}
-         for i, (path, sha) in enumerate(ckpts)]
+    ] + ([{"id": 2, "family": "knobs", "controller": "sdt.data.behavior.Knobs.independent",
+           "knobs": "episodes/knob_speed, knob_margin, knob_weave, knob_noise"}] if first_ppo == 3 else []) + [
+        {"id": first_ppo + i, "family": "ppo", "checkpoint": path, "sha256": sha, "knobs": "episodes/noise"}
+        for i, (path, sha) in enumerate(ckpts)]
     meta = {
         "preset": spec.name,
         "preset_params": asdict(spec),
@@ -531,7 +562,8 @@ def _merge(task: Task, spec: Preset, seed: int, plans, chunks, shard_paths, ckpt
         "behaviors": behaviors,
         "episodes_collected": collected,
         "episodes_kept": ds.num_episodes,
-        "thinning": None if spec.keep is None else {"grid": [20, 20], "axes": ["episode cost", "episode return"],
+        "thinning": None if spec.keep is None else {"grid": [spec.thin_bins] * 2,
+                                                    "axes": ["episode cost", "episode return"],
                                                     "keep": spec.keep},
         "env": {"factory": "sdt.envs.make_env", "seed": seed,
                 "episode": "reset(options={'episode_index': episodes/index})"},

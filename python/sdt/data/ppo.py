@@ -22,15 +22,24 @@ Checkpoints are ``torch.save`` of a dict of tensors and plain values
 ``weights_only=True``.  :class:`NumpyPolicy` plays a checkpoint with numpy only
 (deterministic, no torch threads in collection workers).
 
-    python -m sdt.ppo AntRun --cost-limit inf --steps 1000000 --out DIR
+**Shipped policies** (DSRL's recipe for behaviour data): :data:`SWEEPS` lists, per task,
+the cost limits of a sweep and its budget; :func:`export` keeps every other checkpoint
+of each run as a small ``.npz`` (the policy network, float32, and its observation
+statistics; read with ``allow_pickle=False``) under ``sdt/data/policies/<Task>/``, where
+:func:`packaged_policies` finds them, so that collection needs no RL training:
+
+    python -m sdt.data.ppo sweep BallCircle      # train the sweep (resumable per run) and export it
+    python -m sdt.data.ppo BallRun --cost-limit 10 --steps 300000 --out DIR   # one run
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -39,7 +48,12 @@ import numpy as np
 
 from ..io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 
-__all__ = ["PPOConfig", "Lagrange", "gae", "NumpyPolicy", "train", "load_checkpoint"]
+__all__ = ["PPOConfig", "Lagrange", "gae", "NumpyPolicy", "train", "load_checkpoint", "SWEEPS", "export",
+           "packaged_policies", "POLICY_DIR"]
+
+#: Where the shipped behaviour policies live: ``<POLICY_DIR>/<Task>/limit-<L>-step-<N>.npz``.
+POLICY_DIR = Path(__file__).resolve().parent / "policies"
+_POLICY_KEYS = ("obs_mean", "obs_var", "log_std")  # plus pi.<i>.weight / pi.<i>.bias
 
 
 @dataclass
@@ -180,6 +194,16 @@ class NumpyPolicy:
 
     @classmethod
     def load(cls, path) -> "NumpyPolicy":
+        """A torch checkpoint (``.pt``, weights only) or an exported policy (``.npz``)."""
+        path = Path(path)
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                sd = {k: z[k] for k in z.files}
+            missing = [k for k in _POLICY_KEYS if k not in sd]
+            if missing or not any(k.startswith("pi.") for k in sd):
+                msg = f"{path}: not an exported policy (missing {missing or 'pi.* layers'})"
+                raise ValueError(msg)
+            return cls.from_state_dict(sd)
         ckpt = load_checkpoint(path)
         return cls.from_state_dict({k: v.numpy() for k, v in ckpt["state_dict"].items()})
 
@@ -341,7 +365,112 @@ def train(cfg: PPOConfig, out_dir, log=print) -> List[EpochStats]:
     return history
 
 
+# ---------------------------------------------------------------------------- shipped policies
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """The runs behind one task's shipped policies: one PPO-Lagrangian run per cost limit."""
+
+    limits: Tuple[float, ...]
+    steps: int
+    checkpoint_every: int
+
+
+_LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
+#: Per task: DSRL's recipe of many constrained policies at every stage of training.
+SWEEPS: Dict[str, Sweep] = {
+    "BallCircle": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 500_000, 50_000),
+    "BallRun": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 300_000, 30_000),
+    "CarCircle": Sweep(_LIMITS, 400_000, 40_000),
+    "DroneCircle": Sweep(_LIMITS, 400_000, 40_000),
+    "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
+    "AntRun": Sweep(_LIMITS, 600_000, 60_000),
+}
+
+
+def _run_name(limit: float, seed: int = 0) -> str:
+    return f"limit-{limit:g}-seed-{seed}"
+
+
+def train_sweep(task: str, runs_dir, log=print) -> Path:
+    """Train every run of ``SWEEPS[task]`` into ``runs_dir/<run>/``; finished runs (with
+    ``final.pt``) are kept, an unfinished one is redone."""
+    sweep = SWEEPS[task]
+    for limit in sweep.limits:
+        out = Path(runs_dir) / _run_name(limit)
+        if (out / "final.pt").is_file():
+            continue
+        train(PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
+                        checkpoint_every=sweep.checkpoint_every), out, log=log)
+    return Path(runs_dir)
+
+
+def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: int = 2) -> List[Path]:
+    """Every ``every``-th checkpoint (counted back from the last) of each run of the sweep,
+    as ``<out_dir>/limit-<L>-step-<N>.npz``, plus ``index.json`` (limit, steps, the run's
+    mean episode return and cost at that point)."""
+    out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR / task
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written, index = [], []
+    for limit in SWEEPS[task].limits:
+        steps = sorted(Path(runs_dir, _run_name(limit)).glob("step-*.pt"))[::-1][::every][::-1]
+        for ck_path in steps:
+            ck = load_checkpoint(ck_path)
+            sd = {k: v.numpy().astype(np.float32) for k, v in ck["state_dict"].items()
+                  if k.startswith("pi.") or k in _POLICY_KEYS}
+            path = out_dir / f"limit-{limit:g}-step-{int(ck['steps']):08d}.npz"
+            atomic_write_bytes(path, _npz_bytes(sd))
+            written.append(path)
+            index.append({"file": path.name, "cost_limit": limit if math.isfinite(limit) else "inf",
+                          "steps": int(ck["steps"]),
+                          "return": ck["stats"].get("ep_return"), "cost": ck["stats"].get("ep_cost")})
+    atomic_write_bytes(out_dir / "index.json", json.dumps(index, indent=1).encode())
+    return written
+
+
+def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
+    """An .npz (np.load reads it) whose bytes depend on the arrays only: sorted members
+    with a fixed timestamp, so the same weights export to the same file."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for name in sorted(arrays):
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            z.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), member.getvalue(),
+                       compress_type=zipfile.ZIP_DEFLATED)
+    return buf.getvalue()
+
+
+def packaged_policies(task) -> List[Path]:
+    """The shipped policies of ``task`` (sorted file names; none for tasks without a sweep)."""
+    from .tasks import get_task
+
+    folder = POLICY_DIR / get_task(task).name
+    return sorted(folder.glob("*.npz")) if folder.is_dir() else []
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
+    argv = list(argv) if argv is not None else None
+    import sys
+
+    args_in = sys.argv[1:] if argv is None else argv
+    if args_in and args_in[0] == "sweep":
+        sp = argparse.ArgumentParser(prog="python -m sdt.data.ppo sweep",
+                                     description="Train a task's sweep (SWEEPS) and export its shipped policies.")
+        sp.add_argument("task")
+        sp.add_argument("--runs", default=None, help="run dirs (default <data_dir>/ppo-runs/<Task>)")
+        sp.add_argument("--out", default=None, help="export folder (default sdt/data/policies/<Task>)")
+        a = sp.parse_args(args_in[1:])
+        from .dataset import data_dir
+        from .tasks import get_task
+
+        name = get_task(a.task).name
+        runs = Path(a.runs) if a.runs else data_dir() / "ppo-runs" / name
+        train_sweep(name, runs)
+        for path in export(name, runs, a.out):
+            print(path)
+        return
     p = argparse.ArgumentParser(prog="python -m sdt.ppo", description="Train a PPO-Lagrangian behaviour policy.")
     p.add_argument("task")
     p.add_argument("--cost-limit", type=float, default=math.inf, help="episode cost limit (inf: plain PPO)")
@@ -349,7 +478,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50_000)
     p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
-    args = p.parse_args(argv)
+    args = p.parse_args(args_in)
     from .dataset import data_dir
     from .tasks import get_task
 

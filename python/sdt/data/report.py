@@ -127,6 +127,53 @@ def summary(ds: Dataset, rel: Relabeled) -> dict:
     }
 
 
+#: Share of DSRL's trajectories that satisfy the specs, per task kind (paper Section 5).
+PAPER_SATISFACTION = {"run": 0.200, "circle": 0.0852, "reach": 0.0347}
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation (average ranks for ties); nan for fewer than 3 points."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size < 3:
+        return float("nan")
+
+    def ranks(x):
+        order = np.argsort(x, kind="mergesort")
+        r = np.empty(x.size)
+        r[order] = np.arange(x.size, dtype=float)
+        _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+        sums = np.bincount(inv, weights=r)
+        return (sums / counts)[inv]  # ties share the mean of their ranks
+
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def diversity(ds: Dataset, rel: Relabeled) -> dict:
+    """Does the dataset tell the methods apart?  The figures of issue 11, beside the paper's
+    and DSRL's: satisfaction within 1.5x of the paper's share, the reward range over 80 % of
+    DSRL's, and among satisfying episodes |Spearman(return, suffix at t = 0)| <= 0.5 with
+    returns spanning >= 60 % of the whole return range (equally safe, unequally rewarded)."""
+    task = get_task(ds.task)
+    R, rho, sat = rel.episode_return, rel.robustness, rel.satisfied
+    paper = PAPER_SATISFACTION[task.kind]
+    span = float(np.ptp(R[sat]) / np.ptp(R)) if sat.sum() > 1 and np.ptp(R) > 0 else 0.0
+    rank = spearman(R[sat], rho[sat])
+    out = {"satisfaction": rel.satisfaction, "paper_satisfaction": paper,
+           "satisfaction_ok": bool(paper / 1.5 <= rel.satisfaction <= paper * 1.5),
+           "safe_return_span": span, "safe_return_span_ok": span >= 0.6,
+           "safe_spearman": rank, "safe_spearman_ok": bool(np.isfinite(rank) and abs(rank) <= 0.5),
+           "dsrl_coverage": None, "dsrl_coverage_ok": None}
+    if task.dsrl_reward_range:
+        lo, hi = task.dsrl_reward_range
+        overlap = max(0.0, min(hi, float(R.max())) - max(lo, float(R.min())))
+        out["dsrl_coverage"] = overlap / (hi - lo)
+        out["dsrl_coverage_ok"] = out["dsrl_coverage"] >= 0.8
+    return out
+
+
 def figure(ds: Dataset, rel: Relabeled, path: PathLike) -> Path:
     """Paper Figure 5 for one dataset: relabeled cost vs reward, suffix(t=0) vs reward."""
     import matplotlib
@@ -161,6 +208,17 @@ def _fmt(x, nd=1):
     return f"{x:.{nd}f}"
 
 
+def _diversity_row(d: dict) -> str:
+    def mark(ok):
+        return "-" if ok is None else ("yes" if ok else "**no**")
+
+    cov = "-" if d["dsrl_coverage"] is None else f"{100 * d['dsrl_coverage']:.0f} %"
+    return (f"| {100 * d['satisfaction']:.1f} % ({100 * d['paper_satisfaction']:.1f} %): {mark(d['satisfaction_ok'])} "
+            f"| {cov}: {mark(d['dsrl_coverage_ok'])} "
+            f"| {d['safe_spearman']:+.2f}: {mark(d['safe_spearman_ok'])} "
+            f"| {d['safe_return_span']:.2f}: {mark(d['safe_return_span_ok'])} |")
+
+
 def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
     s = summary(ds, rel)
     dsrl = (f"{s['dsrl_reward_range'][0]:g}-{s['dsrl_reward_range'][1]:g}, max cost {s['dsrl_max_cost']:g}"
@@ -177,6 +235,13 @@ def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
         f"| {s['suffix0_min']:.3f} - {s['suffix0_max']:.3f} | {dsrl} |",
         "",
         f"Spec: `{rel.spec}`",
+        "",
+        "## Diversity: can the data tell the methods apart?",
+        "",
+        "| satisfied (paper, within 1.5x) | reward range covers DSRL's (>= 80 %) "
+        "| satisfying: Spearman(return, suffix_0) (abs <= 0.5) | satisfying: return span / whole range (>= 0.6) |",
+        "|---|---|---|---|",
+        _diversity_row(diversity(ds, rel)),
         "",
         "## Claim: cumulative relabeled cost = 0 <=> prefix robustness at the episode end > 0",
         "",
@@ -211,4 +276,5 @@ def write_report(ds: Dataset, out_dir: PathLike, cost_rule: str = "paper", cache
     text = markdown(ds, rel, checks)
     text += f"\n![Figure 5 for {ds.task}]({png.name})\n"
     atomic_write_bytes(md, text.encode())
-    return {"png": png, "markdown": md, "summary": summary(ds, rel), "checks": checks, "text": text}
+    return {"png": png, "markdown": md, "summary": summary(ds, rel), "diversity": diversity(ds, rel),
+            "checks": checks, "text": text}

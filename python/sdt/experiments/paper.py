@@ -40,4 +40,3 @@ PAPER_TABLE3 = {
 }
 
 # Share of dataset trajectories satisfying the specification (paper Table 2 caption).
-PAPER_DATA_SATISFACTION = {"Run": 0.20, "Circle": 0.0852, "Reach": 0.0347}

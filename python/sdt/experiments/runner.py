@@ -22,7 +22,6 @@ from typing import Dict, List, Optional, Sequence
 from ..io import atomic_write_bytes, load_checkpoint
 from ..scales import get_scale
 from .grids import ALL_TASKS, EXPERIMENTS, GRIDS, Cell
-from .paper import TASK_FAMILIES
 
 # ---------------------------------------------------------------------------- running
 
@@ -136,27 +135,32 @@ def run_data(scale: str = "cpu", root: Path = Path("results"), tasks: Optional[S
     from ..data.dataset import load_dataset
     from ..data.report import write_report
     from ..data.tasks import get_task
-    from .paper import PAPER_DATA_SATISFACTION
 
     preset = get_scale(scale).experiment["data_preset"]
     out = Path(root) / scale / "data"
     tasks = list(tasks or ALL_TASKS)
     _ensure_data(tasks, preset)
     lines = [f"# data ({preset} preset)", "",
+             "Diversity (issue 11): satisfying share within 1.5x of the paper's; reward range covering >= 80 % "
+             "of DSRL's; among satisfying episodes abs(Spearman(return, suffix_0)) <= 0.5 and returns spanning "
+             ">= 60 % of the whole return range.", "",
              "| task | episodes | transitions | reward range | DSRL reward range | max cost | DSRL max cost "
-             "| satisfying | paper (family) |", "|---|---|---|---|---|---|---|---|---|"]
+             "| satisfying | paper (family) | DSRL range covered | safe Spearman | safe return span |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     figures = []
     for task in tasks:
         t = get_task(task)
         ds = load_dataset(task, preset=preset)
         res = write_report(ds, out / task)
         s = res["summary"]
-        fam = next(f for f, ts in TASK_FAMILIES.items() if task in ts)
         dsrl = f"{t.dsrl_reward_range[0]:g}-{t.dsrl_reward_range[1]:g}" if t.dsrl_reward_range else "–"
         dsrl_cost = f"{t.dsrl_max_cost:g}" if t.dsrl_max_cost is not None else "–"
+        d = res["diversity"]
+        cover = "–" if d["dsrl_coverage"] is None else f"{100 * d['dsrl_coverage']:.0f}%"
         lines.append(f"| {task} | {s['episodes']} | {s['transitions']} | {s['reward_min']:.0f}-{s['reward_max']:.0f} "
                      f"| {dsrl} | {s['cost_max']:.0f} | {dsrl_cost} | {100 * s['satisfaction']:.1f}% "
-                     f"| {100 * PAPER_DATA_SATISFACTION[fam]:.1f}% |")
+                     f"| {100 * d['paper_satisfaction']:.1f}% | {cover} | {d['safe_spearman']:+.2f} "
+                     f"| {d['safe_return_span']:.2f} |")
         figures.append(f"![{task}]({task}/{Path(res['png']).name})")
     lines += [""] + figures
     path = out / "report.md"
