@@ -221,8 +221,8 @@ def periodic_eval(episodes: int = 4) -> Callable[[Path], Dict[str, float]]:
 
 def summarize(records: List[dict]) -> dict:
     """Mean over all episodes; std over all episodes and over the per-seed means."""
-    out = {"episodes": len(records)}
     seeds = sorted({r["seed"] for r in records})
+    out = {"episodes": len(records), "seeds": len(seeds)}
     for key, name in (("normalized_return", "reward"), ("cost", "cost"), ("satisfied", "rate"),
                       ("return", "return"), ("robustness", "robustness")):
         v = np.array([float(r[key]) for r in records])

@@ -73,3 +73,14 @@ def test_table2_sample_reuses_the_table2_runs():
 def test_dt_reward_prefix_grid():
     cells = runner.make_plan("dt-reward-prefix", tasks=["BallRun"], seeds=(0,)).cells
     assert [c.algo for c in cells] == ["dt", "dt-reward-prefix"]
+
+
+def test_demo_verdict_needs_two_standard_errors():
+    from sdt.experiments.demo import verdict
+
+    bc = {"rate": 1.0, "reward": 0.50, "reward_seed_std": 0.02, "seeds": 3}
+    clear = {"rate": 1.0, "reward": 0.70, "reward_seed_std": 0.02, "seeds": 3}
+    noisy = {"rate": 1.0, "reward": 0.55, "reward_seed_std": 0.10, "seeds": 3}
+    assert verdict(clear, bc).startswith("SDT beats BC-safe")
+    assert verdict(noisy, bc).startswith("SDT does not beat")  # 0.05 < 2 * hypot(0.1, 0.02) / sqrt(2)
+    assert verdict(dict(clear, rate=0.9), bc).startswith("SDT does not beat")  # less safe

@@ -1,6 +1,6 @@
 """`sdt demo`: the project's main job, on a fresh machine with nothing to download.
 
-Collects the small dataset of one task with the scripted behaviour family, relabels it
+Collects the small dataset of one task (the DSRL-like recipe of sdt.data.collect), relabels it
 with stlrob, trains SDT (`cpu` scale) and BC-safe on it, evaluates both with the same
 evaluator and prints the paper's metrics side by side.  Finished steps are reused on a
 rerun (the dataset, the relabeling cache and complete runs), so an interrupted demo
@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+import numpy as np
+
 
 def _done(run: Path, steps: int) -> bool:
     ck = run / "checkpoint.pt"
@@ -25,17 +27,25 @@ def _done(run: Path, steps: int) -> bool:
     return int(load_checkpoint(ck)["step"]) >= steps
 
 
+def seed_standard_error(summary: dict, key: str) -> float:
+    """Standard error of the mean over evaluation seeds (sample std of the per-seed means)."""
+    n = int(summary.get("seeds", 0))
+    return float(summary[f"{key}_seed_std"] / np.sqrt(n - 1)) if n > 1 else float("inf")
+
+
 def verdict(sdt: dict, bc: dict) -> str:
-    """The paper's reading (Section 5): a method is safe when its satisfaction rate beats
-    BC-safe's; among equally safe methods the higher reward wins."""
+    """The paper's reading (Section 5), with the noise of the seeds: SDT wins when it is at
+    least as safe as BC-safe (rate) and earns more reward by more than 2 standard errors of
+    the difference of their per-seed means."""
+    gap = sdt["reward"] - bc["reward"]
+    se = float(np.hypot(seed_standard_error(sdt, "reward"), seed_standard_error(bc, "reward")))
+    text = (f"rate {sdt['rate']:.2f} vs {bc['rate']:.2f}, reward {sdt['reward']:.2f} vs {bc['reward']:.2f} "
+            f"(difference {gap:+.2f}, 2 standard errors over seeds {2 * se:.2f})")
+    if sdt["rate"] >= bc["rate"] and gap > 2 * se:
+        return f"SDT beats BC-safe: as safe or safer and more reward beyond the seed noise: {text}."
     if sdt["rate"] > bc["rate"]:
-        return (f"SDT is safer than BC-safe: satisfaction rate {sdt['rate']:.2f} vs {bc['rate']:.2f} "
-                f"(reward {sdt['reward']:.2f} vs {bc['reward']:.2f}).")
-    if sdt["rate"] == bc["rate"] and sdt["reward"] > bc["reward"]:
-        return (f"SDT is as safe as BC-safe (rate {sdt['rate']:.2f}) with a higher reward: "
-                f"{sdt['reward']:.2f} vs {bc['reward']:.2f}.")
-    return (f"SDT does not beat BC-safe here: rate {sdt['rate']:.2f} vs {bc['rate']:.2f}, "
-            f"reward {sdt['reward']:.2f} vs {bc['reward']:.2f}.")
+        return f"SDT is safer than BC-safe: {text}."
+    return f"SDT does not beat BC-safe here: {text}."
 
 
 def run_demo(task: str = "BallRun", out: Path = Path("runs/demo"), episodes: int = 20,
