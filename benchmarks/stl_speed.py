@@ -254,7 +254,8 @@ class Remote:
             self.p.stdin.write(json.dumps({"op": op, **kw}) + "\n")
             reply = json.loads(self.p.stdout.readline() or '{"error": "worker died"}')
             if "error" in reply:
-                raise RuntimeError(f"worker {op}: {reply['error']}")
+                msg = f"worker {op}: {reply['error']}"
+                raise RuntimeError(msg)
             return reply["ok"]
         return call
 
@@ -296,7 +297,8 @@ def correctness(stlrob, backend):
             cells.append("0" if n == 0 else f"{m:.3g} ({n}, t={first})")
         if peers:
             print(f"| {k} | " + " | ".join(cells) + " |")
-    print(f"stlrob signal == NumPy baseline exactly on all formulas ({', '.join(i for i in got[BENCH[0]] if i not in PEERS)})")
+    ours = ", ".join(i for i in got[BENCH[0]] if i not in PEERS)
+    print(f"stlrob signal == NumPy baseline exactly on all formulas ({ours})")
     bx = np.array(ARGUS_BUG, float)
     bug = backend.signals(keys=["F[0,2](x>0)"], x=bx.tolist(), v=np.zeros(len(bx)).tolist())["F[0,2](x>0)"]
     ref = stlrob.compile("F[0,2](x>0)", signals=("x", "v")).signal(np.stack([bx, 0 * bx], 1))
@@ -333,18 +335,20 @@ def bench(stlrob, backend, peers, sizes, repeat, budget, seed=0):
 
             inner = max(3, min(50, 200000 // T))   # back-to-back calls per round (cap: 0.2 s)
 
-            def push_all():
+            def push_all(mon=mon, push_rows=push_rows):
                 push = mon.online().push
                 t0 = time.perf_counter()
                 for r in push_rows:
                     push(r)
                 return time.perf_counter() - t0
-            impls = {"suffix": lambda: best_call(lambda: mon.suffix(rows), inner),
-                     "prefix": lambda: best_call(lambda: mon.prefix(rows), inner),
-                     "push": lambda: min(push_all() for _ in range(max(1, inner * T // n))),
-                     **{r: (lambda r=r: backend.time(impl=r, inner=inner)) for r in ready["ready"]}}
+            # (Loop values bound as defaults: each lambda runs in this iteration only.)
+            rounds = max(1, inner * T // n)
+            impls = {"suffix": lambda mon=mon, rows=rows, inner=inner: best_call(lambda: mon.suffix(rows), inner),
+                     "prefix": lambda mon=mon, rows=rows, inner=inner: best_call(lambda: mon.prefix(rows), inner),
+                     "push": lambda rounds=rounds, f=push_all: min(f() for _ in range(rounds)),
+                     **{r: (lambda r=r, inner=inner: backend.time(impl=r, inner=inner)) for r in ready["ready"]}}
             best, spent = {}, {}
-            for rep in range(repeat):            # interleaved: one run of each per round
+            for _rep in range(repeat):            # interleaved: one run of each per round
                 for name, fn in impls.items():
                     if spent.get(name, 0) > REPEAT_BUDGET:
                         continue                 # slow peers: fewer repeats

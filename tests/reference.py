@@ -93,7 +93,8 @@ def nan_check(values, what: str = "value") -> None:
     arr = np.asarray(values, dtype=np.float64)
     if np.isnan(arr).any():
         first = int(np.flatnonzero(np.isnan(arr.ravel()))[0])
-        raise ReferenceNaN(f"NaN in {what} at index {first}")
+        msg = f"NaN in {what} at index {first}"
+        raise ReferenceNaN(msg)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -111,12 +112,15 @@ def pad_margin(f: A.Formula) -> int:
 
 def _check_options(boundary, until, rho_max):
     if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+        msg = f"boundary must be one of {BOUNDARIES}, got {boundary!r}"
+        raise ValueError(msg)
     if until not in UNTILS:
-        raise ValueError(f"until must be one of {UNTILS}, got {until!r}")
+        msg = f"until must be one of {UNTILS}, got {until!r}"
+        raise ValueError(msg)
     rho_max = float(rho_max)
     if not rho_max > 0:
-        raise ValueError(f"rho_max must be positive, got {rho_max}")
+        msg = f"rho_max must be positive, got {rho_max}"
+        raise ValueError(msg)
     return rho_max
 
 
@@ -127,17 +131,21 @@ def _as_trace(f: A.Formula, trace: Mapping[str, np.ndarray]) -> Dict[str, np.nda
     for name, col in trace.items():
         arr = np.asarray(col, dtype=np.float64)
         if arr.ndim != 1:
-            raise ValueError(f"signal {name!r} must be 1-D, got shape {arr.shape}")
+            msg = f"signal {name!r} must be 1-D, got shape {arr.shape}"
+            raise ValueError(msg)
         if n is None:
             n = arr.shape[0]
         elif arr.shape[0] != n:
-            raise ValueError(f"signal {name!r} has length {arr.shape[0]}, expected {n}")
+            msg = f"signal {name!r} has length {arr.shape[0]}, expected {n}"
+            raise ValueError(msg)
         out[name] = arr
     if n is None or n < 1:
-        raise ValueError("the trace must have at least one signal and one sample")
+        msg = "the trace must have at least one signal and one sample"
+        raise ValueError(msg)
     for name in f.signals():
         if name not in out:
-            raise KeyError(f"signal {name!r} missing from the trace")
+            msg = f"signal {name!r} missing from the trace"
+            raise KeyError(msg)
         nan_check(out[name], f"signal {name!r}")
     return out
 
@@ -170,7 +178,8 @@ def _expr(e: A.Expr, trace: Dict[str, np.ndarray]):
             return left * right
         if e.op == "/":
             return left / right
-    raise TypeError(f"not an expression: {e!r}")
+    msg = f"not an expression: {e!r}"
+    raise TypeError(msg)
 
 
 def _predicate(f: A.Compare, trace: Dict[str, np.ndarray]) -> np.ndarray:
@@ -241,7 +250,8 @@ class _Fast:
             return self._until(f, past=False)
         if isinstance(f, A.Since):
             return self._until(f, past=True)
-        raise TypeError(f"not a formula: {f!r}")
+        msg = f"not a formula: {f!r}"
+        raise TypeError(msg)
 
     def _offsets(self, a: int, b):
         """Distances d = |t' - t| covered by [a, b]; an unbounded b is cut past the range."""
@@ -379,7 +389,8 @@ class _Literal:
                 left = min((self.rho(f.left, u) for u in inner), default=rm)
                 terms.append(min(self.rho(f.right, s), left))
             return max(terms, default=-rm)
-        raise TypeError(f"not a formula: {f!r}")
+        msg = f"not a formula: {f!r}"
+        raise TypeError(msg)
 
     def report(self, f) -> np.ndarray:
         return np.array([self.rho(f, t) for t in range(self.n)], dtype=np.float64)

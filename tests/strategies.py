@@ -23,7 +23,6 @@ import os
 
 import numpy as np
 from hypothesis import strategies as st
-
 from stlrob import ast as A
 
 SIGNALS = ("x", "y", "z")
@@ -90,7 +89,8 @@ def _arith(names):
 def predicates(names=SIGNALS):
     simple = st.builds(lambda n, op, c: A.Compare(op, A.Var(n), A.Num(c)), st.sampled_from(names), _OPS, _CONSTANTS)
     flipped = st.builds(lambda n, op, c: A.Compare(op, A.Num(c), A.Var(n)), st.sampled_from(names), _OPS, _CONSTANTS)
-    two = st.builds(lambda a, op, b: A.Compare(op, A.Var(a), A.Var(b)), st.sampled_from(names), _OPS, st.sampled_from(names))
+    two = st.builds(lambda a, op, b: A.Compare(op, A.Var(a), A.Var(b)), st.sampled_from(names), _OPS,
+                    st.sampled_from(names))
     arith = st.builds(lambda e, op, c: A.Compare(op, e, A.Num(c)), _arith(names), _OPS, _CONSTANTS)
     # Mostly simple: repeat the simple ones in the one_of.
     return st.one_of(simple, simple, simple, flipped, two, arith)
@@ -186,7 +186,8 @@ def as_structured(trace, names):
 
 # ----------------------------------------------------------------------------- parser fuzzing
 
-_ODD_NAMES = ["x", "y", "v", "speed", "Gx", "F_1", "_t", "always_on", "U2", "S_", "trueish", "abs1", "inf0", "iff_", "H9"]
+_ODD_NAMES = ["x", "y", "v", "speed", "Gx", "F_1", "_t", "always_on", "U2", "S_", "trueish", "abs1", "inf0", "iff_",
+              "H9"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -231,7 +232,8 @@ def _expressions(draw, depth):
 
 @functools.lru_cache(maxsize=None)
 def any_intervals():
-    big = st.integers(0, 10**6).flatmap(lambda a: st.one_of(st.none(), st.integers(a, a + 10**6)).map(lambda b: A.Interval(a, b)))
+    big = st.integers(0, 10**6).flatmap(
+        lambda a: st.one_of(st.none(), st.integers(a, a + 10**6)).map(lambda b: A.Interval(a, b)))
     return st.one_of(intervals(), big)
 
 

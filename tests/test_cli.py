@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import stlrob
 
 PHI_RUN = "G(x < 1 & (!(v < 2) -> F[1,5] v < 2))"

@@ -6,7 +6,6 @@ docs/engine.md states what they should be; these tests pin those statements down
 
 import numpy as np
 import pytest
-
 import stlrob
 
 RNG = np.random.default_rng(0)

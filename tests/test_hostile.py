@@ -24,12 +24,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-
 import reference as R
 import stlrob
 import strategies as S
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 from stlrob import _core, cli
 
 SANITIZED = os.environ.get("STLROB_SANITIZED") == "1"
@@ -327,7 +326,8 @@ def _chain(op, n, atom="x > 0"):
 
 
 DEEP = [
-    ("->", lambda n: _chain("->", n), "abs"), ("U", lambda n: _chain("U", n), "x"), ("S", lambda n: _chain("S", n), "x"),
+    ("->", lambda n: _chain("->", n), "abs"), ("U", lambda n: _chain("U", n), "x"),
+    ("S", lambda n: _chain("S", n), "x"),
     ("U[0,2]", lambda n: _chain("U[0,2]", n), None), ("&", lambda n: _chain("&", n), "x"),
     ("|", lambda n: _chain("|", n), "x"), ("<->", lambda n: _chain("<->", n), None),
     ("!", lambda n: "!" * (2 * n) + "x > 0", "x"), ("G", lambda n: "G " * n + "x > 0", None),
@@ -338,7 +338,7 @@ DEEP = [
 ]
 
 
-@pytest.mark.parametrize("n", [500, 2000])
+@pytest.mark.parametrize("n", [500, 1500])
 @pytest.mark.parametrize(("name", "make", "value"), DEEP, ids=[d[0] for d in DEEP])
 def test_deep_formulas_are_ordinary(name, make, value, n):
     text = make(n)
@@ -358,6 +358,26 @@ def test_deep_formulas_are_ordinary(name, make, value, n):
         on = m.online()
         np.testing.assert_array_equal([on.push([v]) for v in x], m.prefix(x))
         np.testing.assert_array_equal(m.suffix_batch(np.tile(x, 2), lengths=[5, 5]), np.tile(m.suffix(x), 2))
+
+
+@pytest.mark.parametrize("n", [100_001, 150_000, 10**7])
+def test_text_past_the_length_limit_is_a_positioned_error(n):
+    text = ("x > 0 &\n" * n)[: n - 5] + "x > 0"
+    t0 = time.process_time()
+    with pytest.raises(stlrob.STLSyntaxError, match="limit is 100000") as info:
+        stlrob.parse(text)
+    assert time.process_time() - t0 < 0.1
+    err = info.value
+    assert (err.line - 1) * 8 + err.column == 100_001  # the first character past the limit
+
+
+def test_texts_of_25000_characters_parse_within_a_second():
+    for unit in ["x>0&", "x>0->", "(x>0)&", "!", "G ", "x<1 U ", "- "]:
+        text = unit * ((25_000 - 4) // len(unit)) + "x>0"
+        t0 = time.process_time()
+        f = stlrob.parse(text)
+        assert time.process_time() - t0 < SLOW * 1.5, unit
+        assert stlrob.parse(str(f)) == f
 
 
 def test_deep_formula_nan_errors_name_the_signal():

@@ -14,12 +14,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
-from hypothesis import strategies as st
-
 import reference as R
 import stlrob
 import strategies as S
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 from stlrob import ast as A
 
 if not hasattr(stlrob, "compile"):  # see conftest.py: stlrob._core is not built

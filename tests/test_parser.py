@@ -7,14 +7,13 @@ import re
 from pathlib import Path
 
 import pytest
+import stlrob
+import strategies as S
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.lark import LarkStrategy, from_lark
 from lark import Lark
 from lark.grammar import NonTerminal, Terminal
-
-import stlrob
-import strategies as S
 from stlrob import ast as A
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,7 +41,8 @@ a, b, c, d = (cmp(n, ">", 0.0) for n in "abcd")
 
 def _spaced(words):
     """Words with surrounding whitespace, so that concatenated tokens stay apart."""
-    return st.tuples(st.sampled_from(["", " ", "\n"]), st.sampled_from(words), st.sampled_from([" ", "  ", "\n", "\t"])).map(
+    spaces = st.sampled_from([" ", "  ", "\n", "\t"])
+    return st.tuples(st.sampled_from(["", " ", "\n"]), st.sampled_from(words), spaces).map(
         "".join
     )
 
@@ -91,7 +91,8 @@ _VALID_INTERVAL = st.integers(0, 20).flatmap(
 ).map(lambda t: f"[{t[0]}{t[2]}{t[1]}] ")
 
 # Problems the parser reports after parsing (validation of the tree, not the grammar).
-_VALIDATION = ("empty interval", "is not an integer", "lower bound of an interval cannot be inf", "too large", "overflows")
+_VALIDATION = ("empty interval", "is not an integer", "lower bound of an interval cannot be inf", "too large",
+               "overflows")
 
 
 def _lark_grammar():

@@ -15,11 +15,10 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-
 import reference as R
 import strategies as S
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 from stlrob import ast as A
 from stlrob.parser import parse
 
@@ -237,7 +236,8 @@ def test_pad_equals_clip_on_padded_trace(pair, until):
 
 
 @settings(max_examples=S.examples(60))
-@given(S.formula_and_trace(formula_strategy=S.future_formulas(4), max_len=15), st.sampled_from(MODES), st.sampled_from([inf, 5.0]))
+@given(S.formula_and_trace(formula_strategy=S.future_formulas(4), max_len=15), st.sampled_from(MODES),
+       st.sampled_from([inf, 5.0]))
 def test_suffix_equals_signal_without_past(pair, mode, rho_max):
     f, tr = pair
     try:

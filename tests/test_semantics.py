@@ -17,12 +17,11 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
-from hypothesis import strategies as st
-
 import reference as R
 import stlrob
 import strategies as S
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 from stlrob import ast as A
 
 if not hasattr(stlrob, "compile"):  # see conftest.py: stlrob._core is not built
@@ -120,7 +119,8 @@ def nan_formula_and_trace(draw):
 
 
 @settings(max_examples=S.examples(100))
-@given(pair=nan_formula_and_trace(), mode=st.sampled_from(MODES), method=st.sampled_from(["signal", "suffix", "prefix"]))
+@given(pair=nan_formula_and_trace(), mode=st.sampled_from(MODES),
+       method=st.sampled_from(["signal", "suffix", "prefix"]))
 def test_arithmetic_nan_is_an_error(pair, mode, method):
     # When a predicate's arithmetic makes a NaN on the trace (inf - inf, 0 * inf, 0/0),
     # the reference refuses the trace; docs/semantics.md: "A division that yields NaN

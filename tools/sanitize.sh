@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # Build the C++ core with AddressSanitizer + UBSan and run the stlrob tests against it.
-#   tools/sanitize.sh [pytest args...]      (default: the stlrob tests)
+#   tools/sanitize.sh [pytest args...]      (default: the stlrob tests below)
+# tests/test_hostile.py drives the online monitor after failed pushes (NaN samples, a NaN
+# in the middle of a step, reset), batch lengths that overflow int64, windows far longer
+# than the trace and deep formulas through the sanitized engine.
 # Uses the Python on PATH (with numpy, lark, pytest, hypothesis, pybind11, cmeel-eigen,
 # cmake, ninja); `make sanitize` provides them.
 set -euo pipefail
@@ -22,5 +25,5 @@ export STLROB_SANITIZED=1
 site=$("$py" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
 # -S skips .pth files (an editable install's import hook); site-packages goes on the path.
 tests=("$@")
-[ ${#tests[@]} -gt 0 ] || tests=(tests/test_semantics.py tests/test_engine.py tests/test_nan.py)
+[ ${#tests[@]} -gt 0 ] || tests=(tests/test_semantics.py tests/test_engine.py tests/test_nan.py tests/test_hostile.py)
 LD_PRELOAD="$asan" PYTHONPATH="$build/pkg:$site" "$py" -S -m pytest -p no:cacheprovider -q "${tests[@]}"

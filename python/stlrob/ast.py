@@ -12,8 +12,8 @@ ordinary formula.
 
 from __future__ import annotations
 
-import math
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Iterator, List, Optional, Tuple
 

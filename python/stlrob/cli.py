@@ -52,12 +52,15 @@ def _input_file(path: Path, what: str, streams_ok: bool = False) -> os.stat_resu
     try:
         st = path.stat()
     except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
+        msg = f"{path}: no such file"
+        raise UserError(msg) from None
     except OSError as err:
-        raise UserError(f"{path}: cannot read {what}: {err.strerror}") from None
+        msg = f"{path}: cannot read {what}: {err.strerror}"
+        raise UserError(msg) from None
     if stat.S_ISREG(st.st_mode) or (streams_ok and (stat.S_ISFIFO(st.st_mode) or stat.S_ISCHR(st.st_mode))):
         return st
-    raise UserError(f"{path}: is {_kind(st.st_mode)}, not a {what}")
+    msg = f"{path}: is {_kind(st.st_mode)}, not a {what}"
+    raise UserError(msg)
 
 
 def _spec_text(spec: str) -> str:
@@ -70,13 +73,17 @@ def _spec_text(spec: str) -> str:
         with open(path, encoding="utf-8") as f:
             text = f.read(MAX_SPEC_BYTES + 1)
     except UserError as err:
-        raise UserError(f"cannot read spec file: {err}") from None
+        msg = f"cannot read spec file: {err}"
+        raise UserError(msg) from None
     except OSError as err:
-        raise UserError(f"cannot read spec file {path}: {err.strerror}") from None
+        msg = f"cannot read spec file {path}: {err.strerror}"
+        raise UserError(msg) from None
     except UnicodeDecodeError as err:
-        raise UserError(f"spec file {path} is not UTF-8 text (byte {err.start})") from None
+        msg = f"spec file {path} is not UTF-8 text (byte {err.start})"
+        raise UserError(msg) from None
     if len(text) > MAX_SPEC_BYTES:
-        raise UserError(f"{path}: spec file larger than {MAX_SPEC_BYTES} bytes")
+        msg = f"{path}: spec file larger than {MAX_SPEC_BYTES} bytes"
+        raise UserError(msg)
     return text
 
 
@@ -89,7 +96,8 @@ def _csv_lines(stream: TextIO, name: str) -> Iterator[str]:
             return
         left -= len(line)
         if left < 0:
-            raise UserError(f"{name}: CSV larger than {MAX_CSV_BYTES} bytes; use .npy or .npz for large trajectories")
+            msg = f"{name}: CSV larger than {MAX_CSV_BYTES} bytes; use .npy or .npz for large trajectories"
+            raise UserError(msg)
         text = line.strip()
         if text and not text.startswith("#"):
             yield line
@@ -101,20 +109,25 @@ def _read_csv(stream: TextIO, name: str) -> Dict[str, np.ndarray]:
     lines = _csv_lines(stream, name)
     header_line = next(lines, None)
     if header_line is None:
-        raise UserError(f"{name}: no data (a CSV trajectory needs a header row and samples)")
+        msg = f"{name}: no data (a CSV trajectory needs a header row and samples)"
+        raise UserError(msg)
     header = [h.strip() for h in header_line.split(",")]
     if any(not h for h in header):
-        raise UserError(f"{name}: empty column name in the header row {header_line.strip()!r}")
+        msg = f"{name}: empty column name in the header row {header_line.strip()!r}"
+        raise UserError(msg)
     _check_unique(header, f"{name}: the header row")
     first = next(lines, None)
     if first is None:
-        raise UserError(f"{name}: empty trajectory (only a header row)")
+        msg = f"{name}: empty trajectory (only a header row)"
+        raise UserError(msg)
     try:
         data = np.loadtxt(itertools.chain([first], lines), delimiter=",", comments="#", ndmin=2, dtype=np.float64)
     except ValueError as err:
-        raise UserError(f"{name}: not a numeric CSV below the header: {err}") from None
+        msg = f"{name}: not a numeric CSV below the header: {err}"
+        raise UserError(msg) from None
     if data.shape[1] != len(header):
-        raise UserError(f"{name}: {len(header)} columns in the header but {data.shape[1]} in the rows")
+        msg = f"{name}: {len(header)} columns in the header but {data.shape[1]} in the rows"
+        raise UserError(msg)
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
@@ -122,7 +135,8 @@ def _check_unique(names: List[str], where: str) -> None:
     seen = set()
     for n in names:
         if n in seen:
-            raise UserError(f"{where} names {n!r} twice")
+            msg = f"{where} names {n!r} twice"
+            raise UserError(msg)
         seen.add(n)
 
 
@@ -135,8 +149,11 @@ def _check_npy_header(f, size: int, name: str) -> None:
     shape, _fortran, dtype = read_header(f)
     needed, available = math.prod(shape) * dtype.itemsize, size - (f.tell() - start)
     if needed > available:
-        raise UserError(f"{name}: the header declares shape {shape} of {dtype} ({needed} bytes), "
-                        f"but the file holds {available} bytes after its header")
+        msg = (
+            f"{name}: the header declares shape {shape} of {dtype} ({needed} bytes), "
+                        f"but the file holds {available} bytes after its header"
+        )
+        raise UserError(msg)
     f.seek(start)
 
 
@@ -156,7 +173,8 @@ def load_trajectory(path: str, signals: Optional[List[str]]):
     suffix = p.suffix.lower()
     if suffix not in (".csv", ".npz", ".npy"):
         _input_file(p, "trajectory file")
-        raise UserError(f"{path}: unknown format {suffix!r}; use .npy, .npz, .csv or - for CSV on stdin")
+        msg = f"{path}: unknown format {suffix!r}; use .npy, .npz, .csv or - for CSV on stdin"
+        raise UserError(msg)
     _input_file(p, "trajectory file", streams_ok=suffix == ".csv")
     try:
         if suffix == ".csv":
@@ -170,18 +188,22 @@ def load_trajectory(path: str, signals: Optional[List[str]]):
         if a.dtype.names is not None:
             return a
         if signals is None:
-            raise UserError(f"{path}: a plain .npy array needs --signals naming its columns, e.g. --signals x,v")
+            msg = f"{path}: a plain .npy array needs --signals naming its columns, e.g. --signals x,v"
+            raise UserError(msg)
         if a.ndim == 1 and len(signals) == 1:
             a = a[:, None]
         if a.ndim != 2 or a.shape[1] != len(signals):
-            raise UserError(f"{path}: array of shape {a.shape} does not have the {len(signals)} columns {signals}")
+            msg = f"{path}: array of shape {a.shape} does not have the {len(signals)} columns {signals}"
+            raise UserError(msg)
         return {name: a[:, i] for i, name in enumerate(signals)}
     except UserError:
         raise
     except UnicodeDecodeError as err:
-        raise UserError(f"{path}: not UTF-8 text (byte {err.start})") from None
+        msg = f"{path}: not UTF-8 text (byte {err.start})"
+        raise UserError(msg) from None
     except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
-        raise UserError(f"{path}: cannot read: {err}") from None
+        msg = f"{path}: cannot read: {err}"
+        raise UserError(msg) from None
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:
@@ -195,10 +217,12 @@ def _save_npy(path: str, array: np.ndarray) -> None:
     except FileNotFoundError:
         st = None
     except OSError as err:
-        raise UserError(f"cannot write {path}: {err.strerror}") from None
+        msg = f"cannot write {path}: {err.strerror}"
+        raise UserError(msg) from None
     try:
         if st is not None and stat.S_ISDIR(st.st_mode):
-            raise UserError(f"cannot write {path}: it is a directory")
+            msg = f"cannot write {path}: it is a directory"
+            raise UserError(msg)
         if st is not None and not stat.S_ISREG(st.st_mode):  # FIFO, device, socket: write into it
             data = io.BytesIO()
             np.save(data, array, allow_pickle=False)  # np.save seeks, which pipes cannot
@@ -206,7 +230,8 @@ def _save_npy(path: str, array: np.ndarray) -> None:
                 f.write(data.getbuffer())
             return
         if not target.parent.is_dir():
-            raise UserError(f"cannot write {path}: no directory {target.parent}")
+            msg = f"cannot write {path}: no directory {target.parent}"
+            raise UserError(msg)
         mode = stat.S_IMODE(st.st_mode) if st is not None else 0o666 & ~_umask()
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
         try:
@@ -220,7 +245,8 @@ def _save_npy(path: str, array: np.ndarray) -> None:
             Path(tmp).unlink(missing_ok=True)
             raise
     except OSError as err:
-        raise UserError(f"cannot write {path}: {err.strerror or err}") from None
+        msg = f"cannot write {path}: {err.strerror or err}"
+        raise UserError(msg) from None
 
 
 def _umask() -> int:
@@ -237,7 +263,8 @@ def cmd_eval(args) -> int:
     signals = [s.strip() for s in args.signals.split(",")] if args.signals else None
     if signals is not None:
         if any(not name for name in signals):
-            raise UserError(f"--signals {args.signals!r} has an empty name")
+            msg = f"--signals {args.signals!r} has an empty name"
+            raise UserError(msg)
         _check_unique(signals, "--signals")
     monitor = compile(_spec_text(args.spec), boundary=args.boundary, until=args.until, rho_max=args.rho_max)
     traj = load_trajectory(args.traj, signals)
@@ -253,7 +280,8 @@ def cmd_eval(args) -> int:
     satisfied = rho > 0
     if args.output:
         if series is None:
-            raise UserError("--output needs one of --prefix, --suffix or --signal")
+            msg = "--output needs one of --prefix, --suffix or --signal"
+            raise UserError(msg)
         _save_npy(args.output, series)
     if args.format == "json":
         out = {"formula": str(monitor.formula), "robustness": _number(rho), "satisfied": satisfied}
@@ -283,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="robustness of a formula on a trajectory",
                         description="Print the robustness at t=0 and whether the formula is satisfied.")
     ev.add_argument("spec", help='formula text, e.g. "G(x < 1)", or @FILE to read it from a file')
-    ev.add_argument("traj", help="trajectory: .npy (2-D with --signals, or structured), .npz, .csv, or - for CSV on stdin")
+    ev.add_argument("traj",
+                    help="trajectory: .npy (2-D with --signals, or structured), .npz, .csv, or - for CSV on stdin")
     ev.add_argument("--signals", help="column names of a plain 2-D .npy array, e.g. x,v")
     group = ev.add_mutually_exclusive_group()
     for name in ("prefix", "suffix", "signal"):
@@ -293,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--output", metavar="FILE.npy", help="write the --prefix/--suffix/--signal series to an .npy file")
     ev.add_argument("--boundary", choices=("clip", "pad"), default="clip", help="end of trace handling (default clip)")
     ev.add_argument("--until", choices=("nonstrict", "strict"), default="nonstrict")
-    ev.add_argument("--rho-max", type=float, default=math.inf, help="robustness of true and empty windows (default inf)")
+    ev.add_argument("--rho-max", type=float, default=math.inf,
+                    help="robustness of true and empty windows (default inf)")
     ev.add_argument("--check", action="store_true", help="exit with status 1 when the formula is violated")
     ev.set_defaults(run=cmd_eval)
     pa = sub.add_parser("parse", help="print the canonical form and the signals of a formula")

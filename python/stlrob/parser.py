@@ -15,7 +15,11 @@ from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput
 
 from . import ast
 
-MAX_FORMULA_CHARS = 100_000  # bound what the parser accepts from a file or a command line
+# Bound what the parser accepts from a file or a command line (lark's LALR parser reads
+# ~50k tokens/s: a text of 25,000 characters parses in under half a second).  Printing
+# can make a formula's text up to about 4x longer (spaces, numbers written out), and
+# that text must parse back, so the limit is well above what people write.
+MAX_FORMULA_CHARS = 100_000
 MAX_INTERVAL_BOUND = 2**40  # time steps; beyond this a bound is a typo, not a horizon
 
 
@@ -24,7 +28,7 @@ class STLSyntaxError(ValueError):
 
     def __init__(self, text: str, line: int, column: int, problem: str, hint: str = ""):
         self.text, self.line, self.column, self.problem, self.hint = text, line, column, problem, hint
-        lines = text.split("\n")  # lines as lark counts them (not str.splitlines: \f, \r, ...)
+        lines = text.split("\n", line)  # lines as lark counts them (not str.splitlines: \f, \r, ...)
         src = lines[line - 1].rstrip("\r") if 0 < line <= len(lines) else ""
         pad = "".join("\t" if ch == "\t" else " " for ch in src[: column - 1]).ljust(column - 1)
         msg = f"line {line}, column {column}: {problem}\n  {src}\n  {pad}^"
@@ -231,7 +235,8 @@ def _hint(text: str, err: UnexpectedInput) -> str:
             if token.type == "RPAR" and depth <= 0:
                 return "unbalanced parenthesis: this ')' has no matching '('"
             if previous in _LETTER_KEYWORDS and token.type in ("CMP", "PLUS", "MINUS", "MULOP"):
-                return f"{previous!r} is a reserved word ({_LETTER_KEYWORDS[previous]}); signals cannot be named G, F, U, H, O or S"
+                return (f"{previous!r} is a reserved word ({_LETTER_KEYWORDS[previous]}); "
+                        "signals cannot be named G, F, U, H, O or S")
             if previous in _RESERVED_WORDS and token.type in ("CMP", "PLUS", "MINUS", "MULOP"):
                 return f"{previous!r} is a reserved word ({_RESERVED_WORDS[previous]}); rename the signal"
             if token.type in _KEYWORD_NAMES and "NAME" in expected:
@@ -275,13 +280,15 @@ def parse(text: str) -> ast.Formula:
         msg = f"a formula must be a str or stlrob Formula, not {type(text).__name__}"
         raise TypeError(msg)
     if len(text) > MAX_FORMULA_CHARS:
-        msg = f"formula text is {len(text)} characters long; the limit is {MAX_FORMULA_CHARS}"
-        raise ValueError(msg)
+        line = text.count("\n", 0, MAX_FORMULA_CHARS) + 1
+        column = MAX_FORMULA_CHARS - (text.rfind("\n", 0, MAX_FORMULA_CHARS) + 1) + 1
+        raise STLSyntaxError(text, line, column, f"formula text is {len(text)} characters long",
+                             f"the limit is {MAX_FORMULA_CHARS} characters; this is the first one past it")
     if not re.sub(r"#[^\n]*", "", text).strip():
         raise STLSyntaxError(text, 1, 1, "empty formula", "write a formula such as G(x < 1)")
     try:
         tree = _lark().parse(text)
-    except UnexpectedEOF as err:  # the LALR parser reports end of input as a $END token
+    except UnexpectedEOF:  # the LALR parser reports end of input as a $END token
         raise STLSyntaxError(text, *_end_position(text), "unexpected end of formula") from None
     except (UnexpectedToken, UnexpectedCharacters) as err:
         line, column = err.line, err.column
