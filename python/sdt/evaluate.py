@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 import stlrob
@@ -143,16 +144,23 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
     cost_sum = np.zeros(n)
     prefix = np.full(n, np.inf)  # robustness of the empty past
     monitor_time = 0.0
-    t_start = time.perf_counter()
-    for t in range(T):
-        rows = np.flatnonzero(active)
+    needs_cost = any(token.needs_cost for token in tokens)
+
+    def begin(group: np.ndarray, t: int):
+        """Choose the actions of the group's active episodes at step t and start the step."""
+        rows = group[active[group]]
         if rows.size == 0:
-            break
+            return None
         now = Online(norm, schedule[t], prefix[rows], target_return, ret[rows], cfg.target_cost, cost_sum[rows], T - t)
         for token in tokens:  # the conditioning of step t
             h.cond[token.name][rows, t] = token.online(now)
         actions = policy.act(h, rows, t, gen, deterministic=not cfg.sample)
-        results = pool.step({int(i): a for i, a in zip(rows, actions)})
+        pool.step_async({int(i): a for i, a in zip(rows, actions)})
+        return t, rows, actions
+
+    def finish(t: int, rows: np.ndarray, actions: np.ndarray) -> None:
+        nonlocal monitor_time
+        results = pool.step_wait()
         for j, i in enumerate(rows):
             o, r, term, trunc, info = results[int(i)]
             recs[i].step(actions[j], o, r, term, trunc, info)
@@ -166,11 +174,28 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
             t0 = time.perf_counter()
             prefix[i] = mons[i].push(np.asarray(sample))
             monitor_time += time.perf_counter() - t0
-            if any(token.needs_cost for token in tokens):
+            if needs_cost:
                 cost_sum[i] = float(recs[i].relabel_cost().sum())
             h.length[i] = t + 1
             if term or trunc:
                 active[i] = False
+
+    # Two groups of episodes in turn: while the workers step one, this process chooses
+    # the actions of the other, so that the policy's time and the env's overlap.
+    groups = [g for g in (np.arange(0, n, 2), np.arange(1, n, 2)) if g.size]
+    in_flight: Deque[tuple] = deque()
+    t_start = time.perf_counter()
+    for t in range(T):
+        if not active.any():
+            break
+        for group in groups:
+            started = begin(group, t)
+            if started is not None:
+                in_flight.append(started)
+            if len(in_flight) == len(groups):  # the other group's step, started before this one
+                finish(*in_flight.popleft())
+    while in_flight:
+        finish(*in_flight.popleft())
     wall = time.perf_counter() - t_start
     records = []
     lo, hi = meta["reward_range"]
@@ -207,13 +232,20 @@ def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = 
     return out
 
 
+#: Rollout seed of the periodic evaluations during training: disjoint from the seeds the
+#: experiments report (0, 1, 2), so that a budget read off a learning curve is not chosen
+#: on the episodes it is then evaluated on.
+VALIDATION_SEED = 100
+
+
 def periodic_eval(episodes: int = 4) -> Callable[[Path], Dict[str, float]]:
-    """For `sdt.train.train(eval_callback=...)`: a few episodes of the last checkpoint, one
-    seed, one env worker (evaluating beside training on 2 cores slowed it 5x, so training
-    waits)."""
+    """For `sdt.train.train(eval_callback=...)`: a few episodes of the last checkpoint, the
+    validation seed, one env worker (evaluating beside training on 2 cores slowed it 5x,
+    so training waits)."""
 
     def run_eval(run: Path) -> Dict[str, float]:
-        s = evaluate(run, EvalConfig(episodes=episodes, seeds=(0,), workers=1), progress=False)["summary"]
+        cfg = EvalConfig(episodes=episodes, seeds=(VALIDATION_SEED,), workers=1)
+        s = evaluate(run, cfg, progress=False)["summary"]
         return {k: s[k] for k in ("reward", "cost", "rate", "robustness")}
 
     return run_eval
