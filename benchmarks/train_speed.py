@@ -1,66 +1,189 @@
 """SDT training throughput and achieved FLOP rate, against a dense matmul in the same run.
 
-    python benchmarks/train_speed.py                 # cpu and paper model presets, 1 and 2 threads
-    python benchmarks/train_speed.py --presets cpu --threads 2 --steps 30
+    python benchmarks/train_speed.py                      # cpu and paper presets, 1 and 2 threads
+    python benchmarks/train_speed.py --presets cpu --threads 1 --baseline /tmp/sdt-base --rounds 5
+    python benchmarks/train_speed.py --presets cpu --layout   # one training on 2 threads, or two on 1?
 
-For each model preset and thread count: samples/s of full training steps (sampling,
-forward, backward, AdamW) on synthetic windows of the BallRun shapes, the FLOPs of one
-step counted by torch's FlopCounterMode, hence GFLOP/s, beside the GFLOP/s of a dense
-float32 matmul of similar size measured right before, and their ratio.
+A row is one model preset, thread count and code tree: ms per full training step
+(``learner.sample`` of real K-step windows with `Sequences` when the `--data-preset`
+dataset of BallRun is in $SDT_DATA_DIR, synthetic windows of the BallRun shapes
+otherwise; then the loss, backward, gradient clip and AdamW step of ``learner.update``),
+samples/s, the FLOPs of one step counted by torch's FlopCounterMode, hence GFLOP/s,
+beside the GFLOP/s of a dense float32 matmul measured in the same process right before,
+and their ratio.
+
+Every measurement runs in a fresh process.  ``--baseline DIR`` adds the same rows for
+another checkout (``git worktree add /tmp/sdt-base dec1012``: the landed code), its
+``DIR/python`` first on the path; the trees alternate round by round and each row keeps
+the fastest of ``--rounds`` (other jobs on the machine only ever slow a round down).
+``--layout`` compares grid throughput: one training on all threads against as many
+concurrent one-thread trainings (the experiment runner's ``--workers``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import torch  # noqa: E402
-from sdt.algos.model import DecisionTransformer, ModelConfig, sdt_loss  # noqa: E402
-from sdt.scales import SCALES  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+HERE = Path(__file__).resolve().parent
 
 
-def batch_of(cfg: ModelConfig, B: int):
+# ---------------------------------------------------------------------------- one measurement (child process)
+
+
+def _synthetic_sampler(cfg, B: int):
+    import torch
+
     K = cfg.context
-    return {"cond": {k: torch.randn(B, K) for k in cfg.tokens}, "states": torch.randn(B, K, cfg.state_dim),
-            "actions": torch.rand(B, K, cfg.act_dim) * 1.8 - 0.9, "timesteps": torch.arange(K).repeat(B, 1),
-            "valid": torch.ones(B, K, dtype=torch.bool)}
+    batch = {"cond": {k: torch.randn(B, K) for k in cfg.tokens}, "states": torch.randn(B, K, cfg.state_dim),
+             "actions": torch.rand(B, K, cfg.act_dim) * 1.8 - 0.9, "timesteps": torch.arange(K).repeat(B, 1),
+             "valid": torch.ones(B, K, dtype=torch.bool)}
+    batch["valid"][: B // 10, : K // 2] = False  # some left padding, as real windows have
+    return lambda: batch
 
 
-def step_flops(model, batch) -> int:
-    with FlopCounterMode(display=False) as fc:
-        loss, _ = sdt_loss(model, batch)
-        loss.backward()
-    model.zero_grad(set_to_none=True)
-    return fc.get_total_flops()
+def _data_sampler(learner, preset: str, B: int):
+    """learner.sample over the BallRun dataset `preset`, or None where it is not collected."""
+    import numpy as np
+    from sdt.algos.sequences import Normalizer, Sequences, robustness_weights
+    from sdt.data.dataset import load_dataset
+    from sdt.data.relabel import relabel
+    from sdt.data.tasks import get_task
 
-
-def time_steps(model, batch, steps: int) -> float:
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    for _ in range(3):  # warm up
-        loss, _ = sdt_loss(model, batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    t = time.perf_counter()
-    for _ in range(steps):
-        loss, _ = sdt_loss(model, batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return (time.perf_counter() - t) / steps
+    task = get_task("BallRun")
+    try:
+        ds = load_dataset(task.name, preset=preset)
+    except (FileNotFoundError, OSError, ValueError):
+        return None
+    rl = relabel(ds)
+    norm = Normalizer.fit(ds, rl)
+    seqs = Sequences(ds, rl, norm, episode_weights=robustness_weights(rl.robustness, task.sample_offset))
+    rng = np.random.default_rng(0)
+    return lambda: learner.sample(seqs, rng, B)
 
 
 def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
+    import torch
+
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(reps):
         a @ b
-    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+    flop = 2 * n ** 3 * reps / 1e9
+    return flop / (time.perf_counter() - t), flop / (time.process_time() - c)
+
+
+def measure(preset: str, threads: int, steps: int, batch: int, data_preset: str) -> dict:
+    """Time `steps` training steps of the code tree on sys.path; a dict of the results."""
+    import torch
+    from sdt.algos.model import ModelConfig
+    from sdt.algos.registry import build_learner, get_algo
+    from sdt.algos.sequences import Normalizer
+    from sdt.scales import SCALES, get_scale
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    norm = Normalizer(state_mean=[0.0] * 7, state_std=[1.0] * 7, return_scale=1.0, cost_scale=1.0)
+    learner = build_learner(get_algo("sdt"), (7, 2), preset, norm, max_timestep=101)
+    budget = get_scale(preset).budget["transformer"]
+    learner.setup(budget["lr"], 1e-4, budget["warmup"], 0.25, False)
+    sample = _data_sampler(learner, data_preset, batch)
+    source = f"BallRun/{data_preset}"
+    if sample is None:
+        cfg = ModelConfig(state_dim=7, act_dim=2, max_timestep=101, **SCALES[preset].transformer)
+        sample, source = _synthetic_sampler(cfg, batch), "synthetic"
+    with FlopCounterMode(display=False) as fc:
+        learner.update(sample())
+    flops = fc.get_total_flops()
+    for _ in range(3):  # warm up
+        learner.update(sample())
+    mm, mm_cpu = matmul_gflops()
+    t, c = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        learner.update(sample())
+    sec, cpu = (time.perf_counter() - t) / steps, (time.process_time() - c) / steps
+    return {"sec": sec, "cpu": cpu, "flops": flops, "matmul": mm, "matmul_cpu": mm_cpu, "source": source,
+            "params": sum(p.numel() for p in learner.module.parameters())}
+
+
+# ---------------------------------------------------------------------------- the driver
+
+
+def _launch(tree: Path, args, preset: str, threads: int) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree / "python"), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, str(HERE / "train_speed.py"), "--child", preset, "--threads", str(threads),
+           "--steps", str(args.steps), "--batch", str(args.batch or 0), "--data-preset", args.data_preset]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
+
+
+def _result(proc: subprocess.Popen) -> dict:
+    out, _ = proc.communicate()
+    if proc.returncode:
+        msg = f"benchmark child failed with exit code {proc.returncode}"
+        raise SystemExit(msg)
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _batch(args, preset: str) -> int:
+    return args.batch or (64 if preset == "cpu" else 256)
+
+
+def table(args, trees: dict) -> None:
+    print("| code | preset | params | batch | threads | data | ms/step | samples/s | GFLOP/step | GFLOP/s "
+          "| matmul GFLOP/s | ratio | CPU ms/step | ratio in CPU time |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    best: dict = {}
+    for preset in args.presets.split(","):
+        for threads in [int(t) for t in args.threads.split(",")]:
+            for _ in range(args.rounds):
+                for name, tree in trees.items():
+                    r = _result(_launch(tree, args, preset, threads))
+                    key = (name, preset, threads)
+                    # the fastest round, and the matmul rate of that same process
+                    if key not in best or r["sec"] < best[key]["sec"]:
+                        best[key] = r
+            for name in trees:
+                r, B = best[(name, preset, threads)], _batch(args, preset)
+                flops = r["flops"]  # what this tree computes per step
+                achieved = flops / r["sec"] / 1e9
+                print(f"| {name} | {preset} | {r['params']} | {B} | {threads} | {r['source']} | {1e3 * r['sec']:.1f} "
+                      f"| {B / r['sec']:.0f} | {flops / 1e9:.2f} | {achieved:.1f} | {r['matmul']:.1f} "
+                      f"| {achieved / r['matmul']:.2f} | {1e3 * r['cpu']:.1f} "
+                      f"| {flops / r['cpu'] / 1e9 / r['matmul_cpu']:.2f} |", flush=True)
+            if "baseline" in trees:
+                old, new = best[("baseline", preset, threads)], best[("current", preset, threads)]
+                print(f"|  | {preset}, {threads} thread(s): current / baseline samples/s = "
+                      f"{old['sec'] / new['sec']:.2f}, "
+                      f"in CPU time {old['cpu'] / new['cpu']:.2f} (goal >= 2) |||||||||||||", flush=True)
+            r = best[("current", preset, threads)]
+            ratio, ratio_cpu = r["flops"] / r["sec"] / 1e9 / r["matmul"], r["flops"] / r["cpu"] / 1e9 / r["matmul_cpu"]
+            if preset == "cpu":
+                print(f"|  | cpu, {threads} thread(s): FLOP rate / matmul rate = {ratio:.2f}, in CPU time "
+                      f"{ratio_cpu:.2f} (goal >= 0.5) |||||||||||||", flush=True)
+
+
+def layout(args, tree: Path) -> None:
+    """Samples/s of the whole machine: one training on n threads, or n trainings on 1."""
+    n = os.cpu_count() or 1
+    print("| preset | layout | samples/s per training | samples/s in all |\n|---|---|---|---|")
+    for preset in args.presets.split(","):
+        B = _batch(args, preset)
+        best = {"one": 0.0, "many": 0.0}
+        for _ in range(args.rounds):
+            best["one"] = max(best["one"], B / _result(_launch(tree, args, preset, n))["sec"])
+            procs = [_launch(tree, args, preset, 1) for _ in range(n)]
+            best["many"] = max(best["many"], sum(B / _result(p)["sec"] for p in procs))
+        print(f"| {preset} | 1 training x {n} threads | {best['one']:.0f} | {best['one']:.0f} |")
+        print(f"| {preset} | {n} trainings x 1 thread | {best['many'] / n:.0f} | {best['many']:.0f} |", flush=True)
 
 
 def main() -> None:
@@ -69,26 +192,30 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--batch", type=int, default=None,
                     help="default: 64 (cpu), 256 (paper; the paper uses 2048 on a GPU)")
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per round")
+    ap.add_argument("--rounds", type=int, default=3, help="fresh processes per row; the fastest is kept")
+    ap.add_argument("--data-preset", default="small", help="BallRun dataset to sample windows from, if collected")
+    ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time beside this one")
+    ap.add_argument("--layout", action="store_true", help="compare thread layouts instead")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {os.cpu_count()} cores, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
-    print("| preset | params | batch | threads | ms/step | samples/s | GFLOP/step | GFLOP/s | matmul GFLOP/s | ratio |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for preset in args.presets.split(","):
-        cfg = ModelConfig(state_dim=7, act_dim=2, max_timestep=101, **SCALES[preset].transformer)
-        B = args.batch or (64 if preset == "cpu" else 256)
-        for threads in [int(t) for t in args.threads.split(",")]:
-            torch.set_num_threads(threads)
-            torch.manual_seed(0)
-            model = DecisionTransformer(cfg)
-            batch = batch_of(cfg, B)
-            flops = step_flops(model, batch)
-            mm = matmul_gflops()
-            sec = time_steps(model, batch, args.steps)
-            achieved = flops / sec / 1e9
-            params = sum(p.numel() for p in model.parameters())
-            print(f"| {preset} | {params} | {B} | {threads} | {1e3 * sec:.1f} | {B / sec:.0f} | {flops / 1e9:.2f} "
-                  f"| {achieved:.1f} | {mm:.1f} | {achieved / mm:.2f} |", flush=True)
+    if args.child:
+        B = args.batch or _batch(args, args.child)
+        print(json.dumps(measure(args.child, int(args.threads), args.steps, B, args.data_preset)))
+        return
+    import torch
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, {os.cpu_count()} cores, load average {load:.1f} at the start, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, fastest of {args.rounds} rounds")
+    current = HERE.parent
+    if args.layout:
+        layout(args, current)
+        return
+    trees = {"current": current}
+    if args.baseline is not None:
+        trees["baseline"] = args.baseline
+    table(args, trees)
 
 
 if __name__ == "__main__":

@@ -188,14 +188,14 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
     for t in range(T):
         if not active.any():
             break
-        for group in groups:
+        for g, group in enumerate(groups):
+            while any(job[0] == g for job in in_flight):  # the group's last step first (replies come in order)
+                finish(*in_flight.popleft()[1:])
             started = begin(group, t)
             if started is not None:
-                in_flight.append(started)
-            if len(in_flight) == len(groups):  # the other group's step, started before this one
-                finish(*in_flight.popleft())
+                in_flight.append((g, *started))
     while in_flight:
-        finish(*in_flight.popleft())
+        finish(*in_flight.popleft()[1:])
     wall = time.perf_counter() - t_start
     records = []
     lo, hi = meta["reward_range"]

@@ -57,6 +57,35 @@ def test_left_padding_is_invisible():
     torch.testing.assert_close(mean[:, 2:], mean2[:, 2:])
 
 
+def _reference_forward(model, cond, s, a, ts, valid):
+    """The model as first written: every block over every token with one (B, 1, L, L)
+    mask (causal, padding invisible, a padded query sees itself), then the state tokens."""
+    B, K = s.shape[:2]
+    P = model.per_step
+    L = K * P
+    key_ok = valid.repeat_interleave(P, dim=1)
+    mask = ((torch.ones(L, L, dtype=torch.bool).tril() & key_ok[:, None, :]) | torch.eye(L, dtype=torch.bool))[:, None]
+    x = model.ln_in(model.embed(cond, s, a, ts))
+    for block in model.blocks:
+        x = block(x, mask)
+    mean, log_std = model.head(model.ln_out(x).view(B, K, P, -1)[:, :, -2]).chunk(2, dim=-1)
+    cfg = model.cfg
+    return mean, cfg.log_std_min + 0.5 * (cfg.log_std_max - cfg.log_std_min) * (torch.tanh(log_std) + 1)
+
+
+@pytest.mark.parametrize("padded", [0, 2])
+@pytest.mark.parametrize("K", [4, 2])
+def test_forward_matches_full_attention_over_all_tokens(padded, K):
+    # The fast path (no mask without padding, the last block on the state tokens only)
+    # computes the same function as full attention over every token.
+    model = tiny_model().eval()
+    cond, s, a, ts, valid = random_inputs(K=K)
+    valid[1:, :min(padded, K - 1)] = False  # episode starts in two of the three windows
+    with torch.no_grad():
+        for got, want in zip(model(cond, s, a, ts, valid), _reference_forward(model, cond, s, a, ts, valid)):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
 def test_tanh_gaussian_log_prob_matches_torch_transformed_distribution():
     mean, log_std = torch.tensor([[0.3, -1.2]]), torch.tensor([[-0.5, 0.2]])
     a = torch.tensor([[0.5, -0.9]])
@@ -114,6 +143,27 @@ def test_windows_are_left_padded_within_episodes():
     norm = seqs.norm
     np.testing.assert_allclose(seqs.cond["suffix"], norm.robustness(rl.suffix))
     np.testing.assert_allclose(seqs.cond["rtg"], rl.returns_to_go / norm.return_scale, rtol=1e-6)
+
+
+def test_window_inputs_are_the_dataset_rows():
+    # The windows hold exactly the rows the sampler drew (oldest first, zero in the
+    # padding): checked against plain NumPy indexing of the same draw.
+    ds = synthetic_dataset(lengths=(3, 9, 5), seed=2)
+    rl = relabel(ds, cache=False)
+    seqs = Sequences(ds, rl, Normalizer.fit(ds, rl), episode_weights=np.array([1.0, 2.0, 0.5]))
+    tokens, K = ("rtg", "suffix"), 4
+    b = seqs.sample(np.random.default_rng(7), 32, K, tokens)
+    end = seqs._draw(np.random.default_rng(7), 32)  # the same draw: sample uses the generator only here
+    idx = end[:, None] - np.arange(K - 1, -1, -1)
+    valid = idx >= seqs.episode_start[end][:, None]
+    idx = np.where(valid, idx, end[:, None])
+    np.testing.assert_array_equal(b["valid"].numpy(), valid)
+    np.testing.assert_array_equal(b["timesteps"].numpy(), np.where(valid, seqs.timesteps[idx], 0))
+    for key, table in (("states", seqs.states), ("actions", seqs.actions)):
+        assert b[key].dtype == torch.float32
+        np.testing.assert_array_equal(b[key].numpy(), np.where(valid[..., None], table[idx], 0.0))
+    for t in tokens:
+        np.testing.assert_array_equal(b["cond"][t].numpy(), np.where(valid, seqs.cond[t][idx], 0.0))
 
 
 def test_bc_safe_samples_only_satisfying_episodes():

@@ -68,13 +68,21 @@ class Block(nn.Module):
         self.qkv = nn.Linear(cfg.embed, 3 * cfg.embed)
         self.proj = nn.Linear(cfg.embed, cfg.embed)
         self.mlp = nn.Sequential(nn.Linear(cfg.embed, 4 * cfg.embed), nn.GELU(), nn.Linear(4 * cfg.embed, cfg.embed))
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()  # p = 0 still costs a pass
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor], rows: Optional[slice] = None) -> torch.Tensor:
+        """x: (B, L, D).  mask: (B or 1, 1, Lq, L) bool, True where a query may attend to a
+        key; None for plain causal attention.  `rows`: compute only these token positions,
+        (B, Lq, D) (`mask` then holds their rows): they still attend to every key, but
+        the other queries, their projection and their MLP are never computed."""
         B, L, D = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
-        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
-        x = x + self.drop(self.proj(attn.transpose(1, 2).reshape(B, L, D)))  # (B, L, D)
+        if rows is not None:
+            assert mask is not None, "top-left-aligned is_causal is wrong for a subset of queries: pass their mask rows"
+            x, q = x[:, rows], q[:, :, rows]
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None,
+                                              dropout_p=self.dropout if self.training else 0.0)  # (B, H, Lq, D/H)
+        x = x + self.drop(self.proj(attn.transpose(1, 2).reshape(B, -1, D)))  # (B, Lq, D)
         return x + self.drop(self.mlp(self.ln2(x)))
 
 
@@ -97,6 +105,9 @@ class DecisionTransformer(nn.Module):
         self.head = nn.Linear(d, 2 * cfg.act_dim)  # mean and log-std
         self.log_temperature = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
         self.apply(self._init)
+        # Causal over the interleaved tokens, built once (not saved: checkpoints stay as they were).
+        L = cfg.context * self.per_step
+        self.register_buffer("causal", torch.ones(L, L, dtype=torch.bool).tril(), persistent=False)
 
     @staticmethod
     def _init(m: nn.Module):
@@ -111,36 +122,72 @@ class DecisionTransformer(nn.Module):
         valid (B, K) bool (False for left padding).  Returns the mean and log-std (before
         the tanh) of the action distribution at every step, (B, K, A) each."""
         B, K = states.shape[:2]
-        time = self.embed_time(timesteps.clamp(0, self.cfg.max_timestep - 1))  # (B, K, D)
-        parts = [self.embed_cond[name](cond[name].unsqueeze(-1)) for name in self.cfg.tokens]
-        parts += [self.embed_state(states), self.embed_action(actions)]
-        x = torch.stack([p + time for p in parts], dim=2).reshape(B, K * self.per_step, -1)  # (B, K*P, D)
-        x = self.drop(self.ln_in(x))
-        # Causal over the interleaved tokens, and nobody attends to padding (a padded
-        # query attends to itself only, to keep softmax finite; its output is unused).
-        L = K * self.per_step
-        key_ok = valid.repeat_interleave(self.per_step, dim=1)  # (B, L)
-        causal = torch.ones(L, L, dtype=torch.bool, device=x.device).tril()
-        mask = (causal & key_ok[:, None, :]) | torch.eye(L, dtype=torch.bool, device=x.device)
-        mask = mask[:, None]  # (B, 1, L, L)
-        for block in self.blocks:
+        assert K <= self.cfg.context, f"{K} steps, but the model's context is {self.cfg.context}"
+        x = self.drop(self.ln_in(self.embed(cond, states, actions, timesteps)))  # (B, K*P, D)
+        mask = self.attention_mask(valid)
+        for block in self.blocks[:-1]:
             x = block(x, mask)
-        h = self.ln_out(x).view(B, K, self.per_step, -1)[:, :, -2]  # the state tokens: (B, K, D)
+        # Only the state tokens are read out, and after the last attention a token depends
+        # on nothing but itself: the last block computes their rows only (a fifth of its
+        # projection and MLP with SDT's five tokens per step).
+        rows = slice(self.per_step - 2, None, self.per_step)  # the state tokens
+        L = x.shape[1]
+        last_mask = self.causal[None, None, :L, :L][:, :, rows] if mask is None else mask[:, :, rows]
+        h = self.ln_out(self.blocks[-1](x, last_mask, rows=rows))  # (B, K, D)
         mean, log_std = self.head(h).chunk(2, dim=-1)
         log_std = self.cfg.log_std_min + 0.5 * (self.cfg.log_std_max - self.cfg.log_std_min) * (torch.tanh(log_std) + 1)
         return mean, log_std
+
+    def embed(self, cond: Dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor,
+              timesteps: torch.Tensor) -> torch.Tensor:
+        """The interleaved token embeddings (B, K*P, D): per step the conditioning tokens,
+        the state and the action, each plus the step's timestep embedding."""
+        B, K = states.shape[:2]
+        time = self.embed_time(timesteps.clamp(0, self.cfg.max_timestep - 1))  # (B, K, D)
+        parts = [self.embed_state(states)[:, :, None], self.embed_action(actions)[:, :, None]]  # (B, K, 1, D) each
+        if self.cfg.tokens:
+            parts.insert(0, self._embed_cond(cond))  # (B, K, C, D)
+        return (torch.cat(parts, dim=2) + time[:, :, None]).reshape(B, K * self.per_step, -1)
+
+    def _embed_cond(self, cond: Dict[str, torch.Tensor]) -> torch.Tensor:
+        """All conditioning tokens at once, (B, K, C, D): token c's Linear(1, D) is
+        cond_c * w_c + b_c, so one broadcast multiply-add replaces C small matmuls."""
+        mods = [self.embed_cond[name] for name in self.cfg.tokens]
+        w = torch.stack([m.weight[:, 0] for m in mods])  # (C, D)
+        b = torch.stack([m.bias for m in mods])  # (C, D)
+        c = torch.stack([cond[name] for name in self.cfg.tokens], dim=-1)  # (B, K, C)
+        return torch.addcmul(b, c[..., None], w)
+
+    def attention_mask(self, valid: torch.Tensor) -> Optional[torch.Tensor]:
+        """(B, 1, L, L) bool: causal, and nobody attends to left padding (a padded query
+        attends to itself only, to keep softmax finite; its output is unused).  None when
+        no step is padded: the attention is then plain causal (`is_causal`), with no mask."""
+        if bool(valid.all()):
+            return None
+        L = valid.shape[1] * self.per_step
+        key_ok = valid.repeat_interleave(self.per_step, dim=1)  # (B, L)
+        causal = self.causal[:L, :L]
+        return ((causal & key_ok[:, None, :]) | torch.eye(L, dtype=torch.bool, device=valid.device))[:, None]
 
     @property
     def temperature(self) -> torch.Tensor:
         return self.log_temperature.exp()
 
 
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _normal_log_prob(u, mean, log_std) -> torch.Tensor:
+    """log N(u; mean, exp(log_std)), elementwise (as torch.distributions.Normal, without
+    building a distribution and validating its arguments on every step)."""
+    return -0.5 * ((u - mean) * torch.exp(-log_std)).pow(2) - log_std - _HALF_LOG_2PI
+
+
 def tanh_gaussian_log_prob(mean, log_std, action, eps: float = 1e-6) -> torch.Tensor:
     """log pi(action) for a = tanh(u), u ~ N(mean, std): per step, summed over actions."""
     action = action.clamp(-1 + eps, 1 - eps)
     u = torch.atanh(action)
-    normal = torch.distributions.Normal(mean, log_std.exp())
-    return (normal.log_prob(u) - torch.log1p(-action.pow(2) + eps)).sum(-1)
+    return (_normal_log_prob(u, mean, log_std) - torch.log1p(-action.pow(2) + eps)).sum(-1)
 
 
 def sample_tanh_gaussian(mean, log_std, deterministic: bool = False):
@@ -150,8 +197,7 @@ def sample_tanh_gaussian(mean, log_std, deterministic: bool = False):
         return a, tanh_gaussian_log_prob(mean, log_std, a)
     u = mean + log_std.exp() * torch.randn_like(mean)
     a = torch.tanh(u)
-    normal = torch.distributions.Normal(mean, log_std.exp())
-    logp = (normal.log_prob(u) - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    logp = (_normal_log_prob(u, mean, log_std) - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
     return a, logp
 
 

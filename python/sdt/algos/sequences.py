@@ -97,6 +97,7 @@ class Sequences:
             msg = "no episodes to train on (e.g. BC-safe on a dataset without satisfying episodes)"
             raise DatasetError(msg)
         self._cdf = None  # uniform over self.rows
+        self._tables: Dict[tuple, tuple] = {}  # see _window_table
         if episode_weights is not None:
             w = np.asarray(episode_weights, dtype=np.float64)[episode_of_step[self.rows]]
             if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
@@ -112,18 +113,29 @@ class Sequences:
         return self.rows[np.minimum(pick, len(self.rows) - 1)]
 
     def sample(self, rng: np.random.Generator, batch: int, K: int, tokens) -> Dict[str, torch.Tensor]:
-        end = self._draw(rng, batch)  # (B,)
-        idx = end[:, None] - np.arange(K - 1, -1, -1)[None, :]  # (B, K), oldest first
-        valid = idx >= self.episode_start[end][:, None]
-        idx = np.where(valid, idx, end[:, None])  # padding reads a real row, then is masked
-        out = {
-            "states": torch.from_numpy(np.where(valid[..., None], self.states[idx], 0.0).astype(np.float32)),
-            "actions": torch.from_numpy(np.where(valid[..., None], self.actions[idx], 0.0).astype(np.float32)),
-            "timesteps": torch.from_numpy(np.where(valid, self.timesteps[idx], 0)),
-            "valid": torch.from_numpy(valid),
-            "cond": {t: torch.from_numpy(np.where(valid, self.cond[t][idx], 0.0).astype(np.float32)) for t in tokens},
+        end = torch.from_numpy(self._draw(rng, batch))  # (B,)
+        table, timesteps, episode_start = self._window_table(tuple(tokens))
+        idx = end[:, None] - torch.arange(K - 1, -1, -1)  # (B, K), oldest first
+        valid = idx >= episode_start[end][:, None]
+        idx = torch.where(valid, idx, end[:, None])  # padding reads a real row, then is zeroed
+        rows = torch.where(valid[..., None], table[idx], 0.0)  # (B, K, S + A + C): one gather for all inputs
+        S, A = self.states.shape[1], self.actions.shape[1]
+        return {
+            "states": rows[..., :S], "actions": rows[..., S:S + A],
+            "timesteps": torch.where(valid, timesteps[idx], 0), "valid": valid,
+            "cond": {t: rows[..., S + A + j] for j, t in enumerate(tokens)},
         }
-        return out
+
+    def _window_table(self, tokens: tuple):
+        """The per-row inputs of windows as torch tensors, built once per token tuple:
+        states, actions and the conditioning columns side by side (N, S + A + C), the
+        timesteps and each row's episode start.  So a batch is one gather, not one
+        NumPy fancy index and copy per input."""
+        if tokens not in self._tables:
+            cols = [self.states, self.actions] + [self.cond[t][:, None] for t in tokens]
+            self._tables[tokens] = (torch.from_numpy(np.concatenate(cols, axis=1).astype(np.float32)),
+                                    torch.from_numpy(self.timesteps), torch.from_numpy(self.episode_start))
+        return self._tables[tokens]
 
     def sample_transitions(self, rng: np.random.Generator, batch: int) -> Dict[str, torch.Tensor]:
         """(s, a, r, c', s', done) for value-based methods; c' is the relabeled cost."""

@@ -14,8 +14,9 @@ parent); collection hands whole chunks of episodes to the workers (``map``).  Wi
 from __future__ import annotations
 
 import multiprocessing as mp
+from collections import deque
 from multiprocessing.connection import wait
-from typing import Callable, Dict, Iterable, Iterator, List, Optional, Tuple
+from typing import Callable, Deque, Dict, Iterable, Iterator, List, Optional, Tuple
 
 import numpy as np
 
@@ -191,6 +192,7 @@ class EnvPool:
             self.workers = max(1, min(self.workers, slots))
         self.local = Worker(task_name, reset_noise) if self.workers == 0 else None
         self.conns, self.procs = [], []
+        self._pending: Deque = deque()  # calls sent and not yet received (see _send)
         ctx = mp.get_context(start if start in mp.get_all_start_methods() else "spawn")
         for _ in range(self.workers):
             parent, child = ctx.Pipe()
@@ -203,20 +205,34 @@ class EnvPool:
     def _owner(self, slot: int) -> int:
         return slot % max(self.workers, 1)
 
-    def _scatter(self, cmd: str, items: Dict[int, tuple]) -> Dict[int, object]:
+    def _send(self, cmd: str, items: Dict[int, tuple]) -> None:
+        """Hand `cmd` for these slots to their workers; `_receive` collects the replies.
+        Calls are answered in the order they were sent (each worker's pipe is FIFO)."""
         per: List[list] = [[] for _ in range(max(self.workers, 1))]
         for slot, payload in items.items():
             per[self._owner(slot)].append((slot, *payload))
         if self.local is not None:
-            return dict(zip((b[0] for b in per[0]), getattr(self.local, cmd)(per[0])))
+            self._pending.append(dict(zip((b[0] for b in per[0]), getattr(self.local, cmd)(per[0]))))
+            return
         for w, batch in enumerate(per):
             if batch:
                 self.conns[w].send((cmd, batch))
+        self._pending.append([(w, [b[0] for b in batch]) for w, batch in enumerate(per) if batch])
+
+    def _receive(self) -> Dict[int, object]:
+        """The replies of the oldest call of `_send` not yet received."""
+        sent = self._pending.popleft()
+        if self.local is not None:
+            return sent
         out = {}
-        for w, batch in enumerate(per):
-            if batch:
-                out.update(zip((b[0] for b in batch), self.conns[w].recv()))
+        for w, slots in sent:
+            out.update(zip(slots, self.conns[w].recv()))
         return out
+
+    def _scatter(self, cmd: str, items: Dict[int, tuple]) -> Dict[int, object]:
+        assert not self._pending, "a step_async is still waiting for step_wait"
+        self._send(cmd, items)
+        return self._receive()
 
     def reset(self, requests: Dict[int, Tuple[int, int]]) -> Dict[int, np.ndarray]:
         """slot -> (seed, episode index): the reset observations."""
@@ -225,6 +241,15 @@ class EnvPool:
     def step(self, actions: Dict[int, np.ndarray]) -> Dict[int, tuple]:
         """slot -> action: (obs, reward, terminated, truncated, scalar infos)."""
         return self._scatter("step", {s: (a,) for s, a in actions.items()})
+
+    def step_async(self, actions: Dict[int, np.ndarray]) -> None:
+        """Start `step(actions)` and return at once, so that the caller can work (e.g.
+        choose the actions of other slots) while the workers step; `step_wait` returns
+        the results of the oldest step_async not yet waited for."""
+        self._send("step", {s: (a,) for s, a in actions.items()})
+
+    def step_wait(self) -> Dict[int, tuple]:
+        return self._receive()
 
     def map(self, fn: Callable, jobs: Iterable) -> Iterator[Tuple[int, object]]:
         """(job index, fn(worker, job)) in the order the jobs finish; ``fn`` must be a
