@@ -23,13 +23,15 @@ SCALES: Dict[str, Scale] = {
     "cpu": Scale(
         transformer=dict(embed=64, layers=2, heads=4, context=10, dropout=0.0),
         agent=dict(hidden=(128, 128), vae_hidden=128, num_q=1),
-        budget={"transformer": dict(steps=6000, batch_size=64, lr=3e-4, warmup=500),
+        # 18k transformer steps: read off SDT's learning curve on BallCircle (docs/sdt.md),
+        # applied unchanged to every task and transformer method.
+        budget={"transformer": dict(steps=18000, batch_size=64, lr=3e-4, warmup=500),
                 "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0),
                 "agent": dict(steps=5000, batch_size=256, lr=1e-3, warmup=0)},  # 1-5 min (docs/baselines-offline-rl.md)
         # The grids override the steps per model kind so that the whole cpu grid runs on
         # 2 cores in a bounded time (docs/results.md states it).
         experiment=dict(seeds=(0, 1, 2), episodes=10, data_preset="default",
-                        steps={"transformer": 6000, "mlp": 4000, "agent": 6000}),
+                        steps={"transformer": 18000, "mlp": 4000, "agent": 6000}),
     ),
     "paper": Scale(
         transformer=dict(embed=128, layers=3, heads=8, context=10, dropout=0.1),
