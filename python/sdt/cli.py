@@ -272,7 +272,8 @@ class DemoArgs:
     out: str = arg("runs/demo", "run directory root")
     episodes: int = arg(20, "evaluation episodes per seed")
     seeds: Tuple[int, ...] = arg((0, 1, 2), "evaluation seeds")
-    steps: Optional[int] = arg(None, "SDT gradient steps (default: the cpu preset's)")
+    steps: Optional[int] = arg(8000, "SDT gradient steps (the demo's budget: within 10 minutes on 2 cores; "
+                                     "the cpu scale trains 18k)")
     workers: int = arg(2, "env worker processes")
     fresh: bool = arg(False, "retrain even if the demo's runs exist")
 
