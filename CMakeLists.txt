@@ -23,6 +23,7 @@ option(STLROB_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
 pybind11_add_module(_core MODULE
   cpp/bindings/module.cpp
   cpp/bindings/register_monitor.cpp
+  cpp/stlrob/grad.cpp
   cpp/stlrob/offline.cpp
   cpp/stlrob/online.cpp
   cpp/stlrob/prefix.cpp)

@@ -259,3 +259,16 @@ def _any_formulas(draw, depth):
     if kind == "bool":
         return draw(st.sampled_from(_BOOLEAN))(draw(sub), draw(sub))
     return draw(st.sampled_from((A.Until, A.Since)))(draw(sub), draw(sub), draw(ivals))
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+@st.composite
+def continuous_traces(draw, names=SIGNALS, min_len: int = 1, max_len: int = 12):
+    """dict name -> float64 array of standard normal samples (seeded by hypothesis):
+    distinct values with probability 1, so the min/max semantics has no ties and is
+    differentiable at the drawn point (for gradient tests)."""
+    n = draw(st.integers(min_len, max_len))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    return {name: rng.standard_normal(n) for name in names}

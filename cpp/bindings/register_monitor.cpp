@@ -3,11 +3,13 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <algorithm>
 #include <memory>
 #include <thread>
 #include <tuple>
 #include <vector>
 
+#include "stlrob/grad.hpp"
 #include "stlrob/offline.hpp"
 #include "stlrob/online.hpp"
 
@@ -29,6 +31,11 @@ Output series(What what) {
     default: throw std::invalid_argument("robustness is one value per episode: use batch(), or run(What.SIGNAL)[0]");
   }
 }
+void check_grad(const Rows& grad, int64_t rows) {
+  if (grad.ndim() != 1 || grad.shape(0) != rows)
+    throw std::invalid_argument("grad_output must be a 1-D array of " + std::to_string(rows) + " values");
+}
+
 using NodeTuple = std::tuple<int, int, int, int, double, int, int64_t, int64_t>;
 
 std::shared_ptr<const Program> make_program(const std::vector<NodeTuple>& nodes, int n_columns, int boundary,
@@ -99,6 +106,36 @@ class PyMonitor {
     return out;
   }
 
+  // sum_t grad[t] * d output[t] / d rows, shaped like rows.
+  py::array_t<double> vjp(What what, const Rows& rows, const Rows& grad) {
+    const Output output = series(what);
+    const Trace tr = as_trace(rows, prog_->n_columns);
+    check_grad(grad, tr.rows);
+    py::array_t<double> out({tr.rows, tr.cols});
+    double* dst = out.mutable_data();
+    {
+      py::gil_scoped_release nogil;
+      std::fill_n(dst, tr.rows * tr.cols, 0.0);
+      Gradient(prog_).vjp(output, tr, grad.data(), dst);
+    }
+    return out;
+  }
+
+  py::array_t<double> vjp_batch(What what, const Rows& rows, const std::vector<int64_t>& lengths, const Rows& grad,
+                                int threads) {
+    const Output output = series(what);
+    const Trace tr = as_trace(rows, prog_->n_columns);
+    check_grad(grad, tr.rows);
+    py::array_t<double> out({tr.rows, tr.cols});
+    double* dst = out.mutable_data();
+    {
+      py::gil_scoped_release nogil;
+      std::fill_n(dst, tr.rows * tr.cols, 0.0);
+      stlrob::vjp_batch(prog_, output, tr, lengths, threads, grad.data(), dst);
+    }
+    return out;
+  }
+
   py::dict analysis() const {
     py::dict d;
     d["horizon"] = prog_->horizon;
@@ -162,6 +199,10 @@ void register_monitor(py::module_& m) {
            "rows: (T, n_columns) float64; chunked=False: whole-trace only")
       .def("batch", &PyMonitor::batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("threads"),
            "one value per row (SIGNAL, SUFFIX, PREFIX) or per episode (ROBUSTNESS)")
+      .def("vjp", &PyMonitor::vjp, py::arg("what"), py::arg("rows"), py::arg("grad"),
+           "sum_t grad[t] * d run(what)[t] / d rows, shaped like rows (SIGNAL, SUFFIX, PREFIX)")
+      .def("vjp_batch", &PyMonitor::vjp_batch, py::arg("what"), py::arg("rows"), py::arg("lengths"), py::arg("grad"),
+           py::arg("threads"), "vjp of each episode of concatenated rows; grad has one value per row")
       .def("analysis", &PyMonitor::analysis);
 
   py::class_<PyOnline>(m, "Online")

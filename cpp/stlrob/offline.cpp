@@ -7,6 +7,7 @@
 #include <string>
 #include <thread>
 
+#include "stlrob/grad.hpp"
 #include "stlrob/online.hpp"
 #include "stlrob/prefix.hpp"
 
@@ -486,6 +487,23 @@ void robustness_batch(std::shared_ptr<const Program> program, const Trace& rows,
         throw NanError(err.node, err.index + start[e]);
       }
       out[e] = sig[0];
+    }
+  };
+  parallel_episodes(lengths, threads, each);
+}
+
+void vjp_batch(std::shared_ptr<const Program> program, Output what, const Trace& rows,
+               const std::vector<int64_t>& lengths, int threads, const double* g, double* out) {
+  check_lengths(rows, lengths);
+  auto each = [&](int64_t e0, int64_t e1, const std::vector<int64_t>& start, const std::atomic<bool>& cancel) {
+    Gradient grad(program);
+    for (int64_t e = e0; e < e1 && !cancel; ++e) {
+      Trace ep{rows.data + start[e] * rows.cols, lengths[e], rows.cols};
+      try {
+        grad.vjp(what, ep, g + start[e], out + start[e] * rows.cols);
+      } catch (const NanError& err) {
+        throw NanError(err.node, err.index + start[e]);
+      }
     }
   };
   parallel_episodes(lengths, threads, each);

@@ -33,6 +33,14 @@ class Monitor:
 
         Lengths are validated with overflow-safe sums; a worker thread that cannot start
         raises RuntimeError after the started ones are joined."""
+    def vjp(self, what: What, rows: npt.NDArray[np.float64], grad: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """sum_t grad[t] * d run(what, rows)[t] / d rows, shaped like rows (SIGNAL, SUFFIX,
+        PREFIX; ROBUSTNESS raises ValueError).  grad: (T,), finite.  A NaN in the rows
+        raises NanError whatever check_nan is."""
+    def vjp_batch(self, what: What, rows: npt.NDArray[np.float64], lengths: List[int], grad: npt.NDArray[np.float64],
+                  threads: int) -> npt.NDArray[np.float64]:
+        """vjp of each episode of the concatenated rows (grad: one value per row), on
+        `threads` threads; bit-identical to one-by-one calls."""
     def analysis(self) -> Dict[str, object]: ...
 
 class Online:

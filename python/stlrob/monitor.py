@@ -137,6 +137,51 @@ class Monitor:
             self._mask_batch(out, _ROBUSTNESS, rows, lengths, threads)
         return out
 
+    # ------------------------------------------------------------------ gradients
+    def vjp(self, traj: Trajectory, grad_output, which: str = "signal") -> np.ndarray:
+        """Vector-Jacobian product: sum_t grad_output[t] * d out[t] / d traj, where `out` is
+        `signal`, `suffix`, `prefix` (grad_output shaped (T,)) or `robustness` (a scalar).
+
+        Returns a (T, len(signals)) float64 array in the columns of `signals`.  The
+        gradient is exact wherever the output is differentiable, and a fixed subgradient
+        at ties and kinks (docs/semantics.md#gradients).  A NaN in the trajectory raises
+        ValueError, also with nan="propagate"."""
+        what = _which(which)
+        rows = self.rows(traj)
+        grad = _grad_output(grad_output, which, len(rows))
+        return self._call(self._core.vjp, what, rows, grad)
+
+    def vjp_batch(self, trajs, grad_outputs, which: str = "signal", lengths=None, threads: Optional[int] = None):
+        """`vjp` of many trajectories, bit-identical to one-by-one calls.
+
+        Either `trajs` is a list of trajectories and `grad_outputs` a list of their
+        grad_output (arrays, or scalars for "robustness"); returns a list of (T_i, n)
+        arrays.  Or `trajs` holds the concatenated rows with `lengths`, and grad_outputs is
+        one array of one value per row (one per trajectory for "robustness"); returns one
+        (N, n) array.  `threads`: worker threads (default: all cores); the GIL is released.
+        """
+        what = _which(which)
+        rows, lengths, as_list = self._batch_rows(trajs, lengths)
+        starts = np.cumsum([0] + lengths)
+        if as_list:
+            if len(grad_outputs) != len(lengths):
+                msg = f"{len(lengths)} trajectories but {len(grad_outputs)} grad_outputs"
+                raise ValueError(msg)
+            grad = np.zeros(len(rows))
+            for e, g in enumerate(grad_outputs):
+                grad[starts[e]:starts[e + 1]] = _grad_output(g, which, lengths[e], f" of trajectory {e}")
+        elif which == "robustness":
+            per_episode = _grad_output(np.asarray(grad_outputs, dtype=np.float64), "signal", len(lengths))
+            grad = np.zeros(len(rows))
+            grad[starts[:-1]] = per_episode
+        else:
+            grad = _grad_output(grad_outputs, which, len(rows))
+        out = self._call(self._core.vjp_batch, what, rows, lengths, grad, _threads(threads, len(lengths)),
+                         offsets=lengths)
+        if as_list:
+            return np.split(out, starts[1:-1])
+        return out
+
     # ------------------------------------------------------------------ internals
     def rows(self, traj: Trajectory) -> np.ndarray:
         """The trajectory as a C-contiguous (T, len(signals)) float64 array."""
@@ -275,6 +320,41 @@ class _PropagatingOnlineMonitor(OnlineMonitor):
     def work(self) -> int:
         """Node positions computed since the last reset (value and taint monitors)."""
         return self._core.work + self._taint.work
+
+
+# ---------------------------------------------------------------------- gradients
+_WHICH = {"signal": _SIGNAL, "suffix": _SUFFIX, "prefix": _PREFIX, "robustness": _SIGNAL}
+
+
+def _which(which: str):
+    if which not in _WHICH:
+        msg = f"which must be one of {tuple(_WHICH)}, got {which!r}"
+        raise ValueError(msg)
+    return _WHICH[which]
+
+
+def _grad_output(grad_output, which: str, rows: int, where: str = "") -> np.ndarray:
+    """grad_output as a finite float64 array of one value per row; for "robustness" a
+    finite scalar, placed at row 0 (robustness is signal[0])."""
+    g = _asarray(grad_output)
+    if g.dtype.kind not in "biuf":
+        msg = f"grad_output{where} must hold numbers, got dtype {g.dtype}"
+        raise TypeError(msg)
+    g = np.asarray(g, dtype=np.float64)
+    if which == "robustness":
+        if g.ndim != 0:
+            msg = f"grad_output{where} of robustness must be a scalar, got shape {g.shape}"
+            raise ValueError(msg)
+        scalar, g = float(g), np.zeros(rows)
+        g[0] = scalar
+    elif g.shape != (rows,):
+        msg = f"grad_output{where} of {which} must have shape ({rows},), got {g.shape}"
+        raise ValueError(msg)
+    if not np.isfinite(g).all():
+        index = int(np.flatnonzero(~np.isfinite(g))[0])
+        msg = f"grad_output{where} must be finite; it is {g[index]} at index {index}"
+        raise ValueError(msg)
+    return np.ascontiguousarray(g)
 
 
 # ---------------------------------------------------------------------- input normalization
