@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 
@@ -350,7 +351,8 @@ def test_bad_input_is_a_clear_error():
 
 def test_import_stlrob_does_not_import_torch():
     code = "import sys, stlrob; m = stlrob.compile('x > 0'); assert 'torch' not in sys.modules, 'torch imported'"
-    subprocess.run([sys.executable, "-c", code], check=True, env={"PYTHONPATH": ":".join(sys.path)})
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}  # keeps a sanitizer's LD_PRELOAD
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
 
 
 @pytest.mark.parametrize("which", WHICH)

@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <memory>
+#include <mutex>
 #include <thread>
 #include <tuple>
 #include <vector>
@@ -116,7 +117,10 @@ class PyMonitor {
     {
       py::gil_scoped_release nogil;
       std::fill_n(dst, tr.rows * tr.cols, 0.0);
-      Gradient(prog_).vjp(output, tr, grad.data(), dst);
+      std::unique_ptr<Gradient> gr = take_gradient();
+      gr->vjp(output, tr, grad.data(), dst);  // on an exception the buffers are dropped
+      std::lock_guard<std::mutex> lock(grad_mutex_);
+      if (grad_pool_.size() < 2) grad_pool_.push_back(std::move(gr));
     }
     return out;
   }
@@ -149,8 +153,20 @@ class PyMonitor {
   std::shared_ptr<const Program> program() const { return prog_; }
 
  private:
+  // Gradient buffers reused between calls (fresh ones cost more in page faults than
+  // the computation), as the EvaluatorPool does for values.
+  std::unique_ptr<Gradient> take_gradient() {
+    std::lock_guard<std::mutex> lock(grad_mutex_);
+    if (grad_pool_.empty()) return std::make_unique<Gradient>(prog_);
+    std::unique_ptr<Gradient> gr = std::move(grad_pool_.back());
+    grad_pool_.pop_back();
+    return gr;
+  }
+
   std::shared_ptr<const Program> prog_;
   EvaluatorPool pool_;
+  std::mutex grad_mutex_;
+  std::vector<std::unique_ptr<Gradient>> grad_pool_;
 };
 
 class PyOnline {
