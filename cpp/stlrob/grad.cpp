@@ -235,8 +235,15 @@ void Gradient::vjp(Output what, const Trace& trace, const double* g, double* out
     if (total != 0.0) robustness_vjp(Trace{trace.data, 1, trace.cols}, total, out);
     return;
   }
-  for (int64_t t = 0; t < T; ++t)  // prefix[t] = rho(phi, 0) on s_0..s_t: one pass per t
+  // prefix[t] = rho(phi, 0) on s_0..s_t: one pass per t, up to the root's horizon h; from
+  // t = h on the value at 0 is final (it reads s_0..s_h only), so those t share one pass.
+  const int64_t h = prog.horizon[prog.root()];
+  const int64_t restarts = std::min(h, T);
+  for (int64_t t = 0; t < restarts; ++t)
     if (g[t] != 0.0) robustness_vjp(Trace{trace.data, t + 1, trace.cols}, g[t], out);
+  double total = 0.0;
+  for (int64_t t = restarts; t < T; ++t) total += g[t];
+  if (total != 0.0) robustness_vjp(Trace{trace.data, restarts + 1, trace.cols}, total, out);
 }
 
 }  // namespace stlrob
