@@ -120,7 +120,7 @@ class PyMonitor {
       std::unique_ptr<Gradient> gr = take_gradient();
       gr->vjp(output, tr, grad.data(), dst);  // on an exception the buffers are dropped
       std::lock_guard<std::mutex> lock(grad_mutex_);
-      if (grad_pool_.size() < 2) grad_pool_.push_back(std::move(gr));
+      if (grad_pool_.empty()) grad_pool_.push_back(std::move(gr));
     }
     return out;
   }
