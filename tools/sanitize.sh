@@ -25,5 +25,5 @@ export STLROB_SANITIZED=1
 site=$("$py" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
 # -S skips .pth files (an editable install's import hook); site-packages goes on the path.
 tests=("$@")
-[ ${#tests[@]} -gt 0 ] || tests=(tests/test_semantics.py tests/test_engine.py tests/test_nan.py tests/test_hostile.py)
+[ ${#tests[@]} -gt 0 ] || tests=(tests/test_semantics.py tests/test_engine.py tests/test_nan.py tests/test_hostile.py tests/test_grad.py)
 LD_PRELOAD="$asan" PYTHONPATH="$build/pkg:$site" "$py" -S -m pytest -p no:cacheprovider -q "${tests[@]}"
