@@ -5,7 +5,7 @@
 
 1. **Plan.** The preset and the seed fix, for every episode ``k`` of the collection,
    its behaviour: a behaviour family (scripted controller, scripted controller with
-   bursts, or a PPO checkpoint) and its knobs, drawn from
+   bursts, scripted controller with independent knobs, or a PPO policy) and its knobs, drawn from
    ``SeedSequence(seed, spawn_key=(k,))``.  Nothing else is random: the env resets to
    episode ``k`` of ``make_env(task, seed)`` and the policy's noise is seeded from
    ``(seed, k)`` too, so every episode is a function of ``(seed, k, plan)`` and the
@@ -15,9 +15,9 @@
    ``<data_dir>/shards/<Task>-<preset>-<key>/chunk-NNNNN.npz`` (``key`` hashes the
    plan and the code version).  A rerun after an interruption skips the chunks
    whose shard exists and is readable.
-3. **Merge and thin.** The shards are concatenated in episode order; the default
-   presets then keep ``preset.keep`` episodes spread evenly over a 20 x 20 grid of
-   (episode cost, episode return), as DSRL thins its data; the result is written
+3. **Merge and thin.** The shards are concatenated in episode order; presets with
+   ``keep`` then keep that many episodes spread evenly over a ``thin_bins`` x
+   ``thin_bins`` grid of (episode cost, episode return), as DSRL thins its data; the result is written
    atomically with a manifest that records the behaviours, the seeds, the counts and
    the throughput (env steps/s).  The shards are removed afterwards.
 
@@ -30,9 +30,15 @@ Behaviour families (``Behavior``):
   ``burst`` steps every ``period`` steps: short violations that recover (or not)
   give intermediate costs and episodes that satisfy the STL spec despite a
   nonzero env cost;
-* ``ppo``: a PPO-Lagrangian checkpoint (:mod:`sdt.ppo`) found under
-  ``<data_dir>/policies/<Task>/``, played with Gaussian action noise of std
-  ``noise``; without checkpoints these episodes fall back to ``scripted``.
+* ``knobs``: a scripted controller whose speed, margin, weave and noise are drawn
+  independently (:meth:`sdt.data.behavior.Knobs.independent`), so that equally safe
+  episodes differ in reward;
+* ``ppo``: a PPO-Lagrangian policy (:mod:`sdt.data.ppo`): the shipped ones of the
+  task's cost-limit sweep and any under ``<data_dir>/policies/<Task>/``, played with
+  Gaussian action noise of std ``noise``; without policies these episodes fall back to
+  the other families.
+
+The presets (:data:`PRESETS`) follow DSRL's recipe for every task (:func:`_dsrl_like`).
 """
 
 from __future__ import annotations
