@@ -135,7 +135,11 @@ def test_find_checkpoints_skips_duplicate_final(tmp_path):
     names = [(p.parent.name, p.name) for p in find_checkpoints("AntRun", tmp_path)]
     assert names == [("limit-inf-seed-0", "step-00100000.pt"), ("limit-inf-seed-0", "step-00200000.pt"),
                      ("short", "final.pt")]
-    assert find_checkpoints("BallRun", tmp_path) == []
+    from sdt.data.ppo import packaged_policies
+
+    shipped = packaged_policies("BallRun")  # no user policies for BallRun here: only the shipped ones
+    assert find_checkpoints("BallRun", tmp_path) == shipped and all(p.suffix == ".npz" for p in shipped)
+    assert packaged_policies("AntRun") == []  # (the AntRun names above are all the user's)
 
 
 def test_knobs_and_shipped_policy_episodes(tmp_path):
