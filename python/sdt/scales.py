@@ -23,8 +23,9 @@ SCALES: Dict[str, Scale] = {
     "cpu": Scale(
         transformer=dict(embed=64, layers=2, heads=4, context=10, dropout=0.0),
         agent=dict(hidden=(128, 128), vae_hidden=128, num_q=1),
-        # 18k transformer steps: read off SDT's learning curve on BallCircle (docs/sdt.md),
-        # applied unchanged to every task and transformer method.
+        # 18k transformer steps, chosen on BallCircle (an earlier SDT was safe from ~16.5k
+        # steps) and applied unchanged to every task and transformer method; SDT's learning
+        # curve at this budget (docs/results.md) shows safety not yet converged.
         budget={"transformer": dict(steps=18000, batch_size=64, lr=3e-4, warmup=500),
                 "mlp": dict(steps=6000, batch_size=256, lr=1e-3, warmup=0),
                 "agent": dict(steps=5000, batch_size=256, lr=1e-3, warmup=0)},  # 1-5 min (docs/baselines-offline-rl.md)

@@ -451,10 +451,9 @@ def packaged_policies(task) -> List[Path]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    argv = list(argv) if argv is not None else None
     import sys
 
-    args_in = sys.argv[1:] if argv is None else argv
+    args_in = list(sys.argv[1:] if argv is None else argv)
     if args_in and args_in[0] == "sweep":
         sp = argparse.ArgumentParser(prog="python -m sdt.data.ppo sweep",
                                      description="Train a task's sweep (SWEEPS) and export its shipped policies.")
