@@ -84,3 +84,49 @@ def test_demo_verdict_needs_two_standard_errors():
     assert verdict(clear, bc).startswith("SDT beats BC-safe")
     assert verdict(noisy, bc).startswith("SDT does not beat")  # 0.05 < 2 * hypot(0.1, 0.02) / sqrt(2)
     assert verdict(dict(clear, rate=0.9), bc).startswith("SDT does not beat")  # less safe
+
+
+_SLEEPER = '''
+import os, time
+def job(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(120)
+'''
+_DRIVER = '''
+import sys
+from sdt.data.backends import ProcessPool
+pool = ProcessPool(1)
+for _ in pool.map(__import__("sleeper").job, [(sys.argv[1],)]):
+    pass
+'''
+
+
+def test_killed_driver_leaves_no_worker(tmp_path):
+    """SIGKILL of the driver (no cleanup runs) still ends its spawned workers: none keeps
+    training into the run directories beside a rerun."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "sleeper.py").write_text(_SLEEPER)
+    pid_file = tmp_path / "worker.pid"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    driver = subprocess.Popen([sys.executable, "-c", _DRIVER, str(pid_file)], env=env)
+    deadline = time.monotonic() + 120
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and driver.poll() is None, "the worker never started"
+        time.sleep(0.1)
+    worker = int(pid_file.read_text())
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    os.kill(worker, signal.SIGKILL)
+    pytest.fail("the worker outlived its driver by 30 s")

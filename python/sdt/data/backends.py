@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Iterator, List, Optional, Sequence, Tuple
 
@@ -24,14 +26,28 @@ Outcome = Tuple[int, object, Optional[BaseException]]
 RAY_INSTALL = 'pip install "stlrob[ray]" (from a checkout: pip install ".[ray]")'
 
 
+def _exit_with(parent: int, poll: float = 1.0) -> None:
+    """Runs in each worker: end this process once ``parent`` (the driver) is gone, so that a
+    killed driver leaves no workers behind still training into its run directories."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-driver", daemon=True).start()
+
+
 class ProcessPool:
-    """``workers`` spawned processes of this machine (spawn: safe beside torch threads)."""
+    """``workers`` spawned processes of this machine (spawn: safe beside torch threads);
+    they exit within a second of the driver, however it ends (SIGKILL included)."""
 
     def __init__(self, workers: int):
         import multiprocessing as mp
 
         self.workers = max(1, int(workers))
-        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                         initializer=_exit_with, initargs=(os.getpid(),))
 
     def describe(self) -> str:
         return f"{self.workers} local worker process(es)"
