@@ -3,6 +3,7 @@ beside STLCG++ (`pip install stlcgpp`) when it is installed.
 
     python benchmarks/grad_speed.py [--batch 64] [--lengths 1000 10000] [--beta 10]
                                     [--stlcg-traces 4] [--threads 1]
+                                    [--until-widths 10 1000] [--until-length 100000] [--skip-table]
 
 For each formula and length T: the robustness of `--batch` traces and its gradient
 with respect to every sample.  stlrob: `robustness_batch` + `vjp_batch(..., "robustness")`
@@ -12,6 +13,10 @@ builds T x T masks per trace, so it runs trace by trace on `--stlcg-traces` trac
 and its time is scaled to the batch (printed as such); shapes whose masks would need
 more than `--stlcg-max-gb` are skipped.  Values are compared where the two semantics
 coincide (docs/semantics.md#smooth-semantics).  Best of `--repeat` rounds, wall time.
+
+Then the bounded until's cost against its width: value + gradient of
+`(x > 0) U[0,w] (v > 0)` on one trace of `--until-length` samples for each width in
+`--until-widths`, in ns per sample, both semantics (O(1) per sample whatever w).
 """
 
 from __future__ import annotations
@@ -71,8 +76,48 @@ def main(argv=None):
     ap.add_argument("--stlcg-max-gb", type=float, default=6.0)
     ap.add_argument("--threads", type=int, default=1, help="stlrob worker threads (torch: torch.set_num_threads)")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--until-widths", type=int, nargs="*", default=[10, 1000], help="w of (x > 0) U[0,w] (v > 0)")
+    ap.add_argument("--until-length", type=int, default=100_000, help="T of the until-width rows")
+    ap.add_argument("--skip-table", action="store_true", help="only the until-width rows")
     args = ap.parse_args(argv)
+    if not args.skip_table:
+        table(args)
+    if args.until_widths:
+        until_widths(args)
 
+
+def value_and_gradient(m, rows, lengths, threads):
+    """A call that computes the robustness of each trace of `rows` and its gradient."""
+    ones = np.ones(len(lengths))
+
+    def run():
+        rob = m.robustness_batch(rows, lengths=lengths, threads=threads)
+        grad = m.vjp_batch(rows, ones, "robustness", lengths=lengths, threads=threads)
+        return rob, grad
+
+    return run
+
+
+def traces(rng, n):
+    return np.column_stack([rng.standard_normal(n), 1 + 1.5 * rng.standard_normal(n)])
+
+
+def until_widths(args):
+    T = args.until_length
+    rows = traces(np.random.default_rng(0), T)
+    print(f"\n(x > 0) U[0,w] (v > 0), one trace of T = {T}, beta {args.beta}: value + gradient, ns per sample")
+    print(f"{'w':>8} {'classical':>10} {'smooth':>10}")
+    for w in args.until_widths:
+        times = []
+        for kw in ({}, {"semantics": "smooth", "temperature": args.beta}):
+            m = stlrob.compile(f"(x > 0) U[0,{w}] (v > 0)", signals=("x", "v"), **kw)
+            run = value_and_gradient(m, rows, [T], args.threads)
+            run()  # warms the buffers up
+            times.append(best(run, args.repeat) / T * 1e9)
+        print(f"{w:>8} {times[0]:>10.0f} {times[1]:>10.0f}", flush=True)
+
+
+def table(args):
     try:
         import torch
         from stlcgpp import formula as _  # noqa: F401
@@ -91,19 +136,11 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     for name, (text, width) in FORMULAS.items():
         for T in args.lengths:
-            rows = np.column_stack([rng.standard_normal(args.batch * T),
-                                    1 + 1.5 * rng.standard_normal(args.batch * T)])
-            lengths = [T] * args.batch
-            ones = np.ones(args.batch)
+            rows = traces(rng, args.batch * T)
             out = {}
             for sem, kw in (("classical", {}), ("smooth", {"semantics": "smooth", "temperature": args.beta})):
                 m = stlrob.compile(text, signals=("x", "v"), **kw)
-
-                def run(m=m, rows=rows, lengths=lengths, ones=ones):
-                    rob = m.robustness_batch(rows, lengths=lengths, threads=args.threads)
-                    grad = m.vjp_batch(rows, ones, "robustness", lengths=lengths, threads=args.threads)
-                    return rob, grad
-
+                run = value_and_gradient(m, rows, [T] * args.batch, args.threads)
                 value = run()[0]  # also warms the buffers up
                 out[sem] = (best(run, args.repeat), value)
             line = f"{name:22} {T:>6} {out['classical'][0] * 1e3:>10.1f} {out['smooth'][0] * 1e3:>10.1f} " \

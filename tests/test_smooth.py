@@ -267,6 +267,40 @@ def test_vjp_matches_finite_differences(data, boundary, which, seed):
                                rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("boundary", ["clip", "pad"])
+@pytest.mark.parametrize("w", [0, 1, 6, 29, 300])
+def test_bounded_until_on_long_traces_and_wide_windows(boundary, w):
+    # The engine slides products of the recursion's steps in blocks of the window's width
+    # (docs/semantics.md, *Cost and numerics*): over many blocks, windows cut at the ends and
+    # infinite operands (true, false, +-inf samples), values are the brute force's, and
+    # gradients (finite operands) torch autograd's on it.
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(w)
+    names = ("x", "v")
+    rows = rng.standard_normal((70, 2)) * 3
+    wild = rows.copy()
+    wild[rng.random(70) < 0.08, 0] = inf
+    wild[rng.random(70) < 0.08, 0] = -inf
+    wild[rng.random(70) < 0.08, 1] = inf
+    wild[rng.random(70) < 0.08, 1] = -inf
+    texts = [f"x > 0 U[0,{w}] v > 0", f"x > 0 S[0,{w}] v > 0", f"(x > 0 | true) U[2,{w + 2}] v > 0",
+             f"x > 0 S[1,{w + 1}] (v > 0 & false)", f"x > 0 U[0,{w}] (v > 0 | true)"]
+    for text in texts:
+        f = stlrob.parse(text)
+        beta = 2.0
+        m = stlrob.compile(f, signals=names, boundary=boundary, semantics="smooth", temperature=beta)
+        front, back = margins(m, boundary)
+        for r in (rows, wild):
+            expected = reference(_Numpy, f, r.tolist(), names, "signal", boundary, inf, beta, front, back)
+            np.testing.assert_allclose(m.signal(r), expected, rtol=1e-12, atol=1e-12, err_msg=text)
+        x = torch.tensor(rows[:40], requires_grad=True)
+        out = torch.stack(reference(_Torch(torch), f, list(x), names, "signal", boundary, 5.0, beta, front, back))
+        g = rng.standard_normal(40)
+        m5 = stlrob.compile(f, signals=names, boundary=boundary, rho_max=5.0, semantics="smooth", temperature=beta)
+        (want,) = torch.autograd.grad((out * torch.as_tensor(g)).sum(), x)
+        np.testing.assert_allclose(m5.vjp(rows[:40], g), want.numpy(), rtol=1e-10, atol=1e-12, err_msg=text)
+
+
 # ----------------------------------------------------------------------------- beta -> infinity
 
 

@@ -86,6 +86,159 @@ void sliding_pairs(const double* key, const double* wt, int64_t n, int64_t a, in
   }
 }
 
+// ---- Bounded until p U[0,w] q: u at r is the recursion u_j = smin(p_j, smax(q_j, u_{j+1}))
+// on the window [r, hi], hi = min(r + w, n-1), started with u_{hi+1} = -inf.  In exp space,
+// P = exp(-beta p), Q = exp(-beta q), U = exp(-beta u), a step is the Moebius map
+// U_j = ((P+Q) U_{j+1} + P Q) / (U_{j+1} + Q) of the matrix [[P+Q, PQ], [1, Q]], and u at r is
+// the product of the window's matrices applied to U = inf, the vector (1, 0).  Maps do not
+// change when a matrix is scaled, and all entries are >= 0, so an entry E is kept as
+// -log(E) / beta ("value units"; +inf is a zero entry) up to a common shift: the product is
+// (AB)_ik = smin(A_i0 + B_0k, A_i1 + B_1k), a stable log-sum-exp, and it is shifted to a
+// smallest entry of 0 so that nothing grows with the window.  The products slide in blocks
+// of the window's width as sliding_pairs does (the product is associative, not
+// commutative: the block's part from r on, times the next block's part up to hi).
+
+constexpr double kPosInf = std::numeric_limits<double>::infinity();
+
+// The step's matrix; infinite operands are the limits of the map: p = -inf gives the
+// constant u = -inf, q = +inf the constant u = p, q = -inf the map smin(p, u_next), and
+// p = +inf (the general form, where P = 0) the map smax(q, u_next).
+inline SoftMat step(double p, double q, double beta) {
+  double w;
+  if (p == kNegInf) return {0.0, 0.0, kPosInf, kPosInf};
+  if (q == kPosInf) return {p, p, 0.0, 0.0};
+  if (q == kNegInf) return {0.0, p, kPosInf, 0.0};
+  return {smin2(p, q, beta, w), p + q, 0.0, q};
+}
+
+// gp, gq += the adjoint bar of step(p, q)'s finite entries carried to p and q.
+inline void step_vjp(double p, double q, double beta, const SoftMat& bar, double& gp, double& gq) {
+  if (p == kNegInf) return;
+  if (q == kPosInf) {
+    gp += bar[0] + bar[1];
+  } else if (q == kNegInf) {
+    gp += bar[1];
+  } else {
+    double w;
+    smin2(p, q, beta, w);
+    gp += bar[0] * w + bar[1];
+    gq += bar[0] * (1.0 - w) + bar[1] + bar[3];
+  }
+}
+
+// A B, shifted to a smallest entry of 0 (no entry of a step or product is -inf, and a
+// column of them is never all +inf: at least one entry is finite).
+inline SoftMat mul(const SoftMat& A, const SoftMat& B, double beta) {
+  double w;
+  SoftMat C = {smin2(A[0] + B[0], A[1] + B[2], beta, w), smin2(A[0] + B[1], A[1] + B[3], beta, w),
+               smin2(A[2] + B[0], A[3] + B[2], beta, w), smin2(A[2] + B[1], A[3] + B[3], beta, w)};
+  const double m = std::min({C[0], C[1], C[2], C[3]});
+  for (double& c : C) c -= m;
+  return C;
+}
+
+// Abar, Bbar += the adjoints of A and B from Cbar, the adjoint of C = A B.  The shift is
+// left out: the output moves with a common shift of any product's entries, so every
+// adjoint sums to 0 and the shift's own adjoint vanishes.  An infinite entry of C has no
+// adjoint (nothing moves it).
+inline void mul_vjp(const SoftMat& A, const SoftMat& B, const SoftMat& Cbar, double beta, SoftMat& Abar,
+                    SoftMat& Bbar) {
+  for (int i = 0; i < 2; ++i)
+    for (int k = 0; k < 2; ++k) {
+      const double c = Cbar[2 * i + k];
+      double w;
+      if (c == 0.0 || !std::isfinite(smin2(A[2 * i] + B[k], A[2 * i + 1] + B[2 + k], beta, w))) continue;
+      Abar[2 * i] += c * w;
+      Abar[2 * i + 1] += c * (1.0 - w);
+      Bbar[k] += c * w;
+      Bbar[2 + k] += c * (1.0 - w);
+    }
+}
+
+// The window [r, hi]'s product applied to U = inf, (c0, c1) = suf[r] z with z the first
+// column of pre[hi] when hi lies in the next block, (0, +inf) (the vector (1, 0)) when
+// not; u = c0 - c1.  w0, w1: the softmax weights of c0 and c1 on their first terms.
+struct Window {
+  double z0, z1, c0, c1, w0, w1;
+  Window(const SoftMat& suf, const SoftMat* pre, double beta)
+      : z0(pre ? (*pre)[0] : 0.0), z1(pre ? (*pre)[2] : kPosInf) {
+    c0 = smin2(suf[0] + z0, suf[1] + z1, beta, w0);
+    c1 = smin2(suf[2] + z0, suf[3] + z1, beta, w1);
+  }
+};
+
+// v[at(r)] = u at r for r in [0, n) with at(r) = r (until) or n-1-r (since: the until of
+// the reversed range).  pre, suf: the block products, kept for bounded_until_vjp.
+void bounded_until(const double* x, const double* y, int64_t n, int64_t w, bool reversed, double beta,
+                   std::vector<SoftMat>& steps, std::vector<SoftMat>& pre, std::vector<SoftMat>& suf, double* v) {
+  auto at = [&](int64_t r) { return reversed ? n - 1 - r : r; };
+  const int64_t W = std::min(w, n - 1) + 1;
+  steps.resize(n);
+  pre.resize(n);
+  suf.resize(n);
+  for (int64_t r = 0; r < n; ++r) steps[r] = step(x[at(r)], y[at(r)], beta);
+  for (int64_t blk = 0; blk < n; blk += W) {
+    const int64_t end = std::min(blk + W, n);
+    pre[blk] = steps[blk];
+    for (int64_t r = blk + 1; r < end; ++r) pre[r] = mul(pre[r - 1], steps[r], beta);
+    suf[end - 1] = steps[end - 1];
+    for (int64_t r = end - 2; r >= blk; --r) suf[r] = mul(steps[r], suf[r + 1], beta);
+  }
+  for (int64_t r = 0; r < n; ++r) {
+    const int64_t hi = std::min(r + w, n - 1);
+    const Window win(suf[r], r / W != hi / W ? &pre[hi] : nullptr, beta);
+    v[at(r)] = win.c0 - win.c1;  // +-inf when c0 or c1 is (never both)
+  }
+}
+
+// gx, gy += sum_r g[at(r)] d v[at(r)] / d (x, y), back through the products of
+// bounded_until (pre, suf, v as it left them).  An infinite output has gradient 0.
+void bounded_until_vjp(const double* x, const double* y, int64_t n, int64_t w, bool reversed, double beta,
+                       const std::vector<SoftMat>& pre, const std::vector<SoftMat>& suf, const double* v,
+                       const double* g, double* gx, double* gy, std::vector<SoftMat>& steps,
+                       std::vector<SoftMat>& pre_bar, std::vector<SoftMat>& suf_bar) {
+  auto at = [&](int64_t r) { return reversed ? n - 1 - r : r; };
+  const int64_t W = std::min(w, n - 1) + 1;
+  steps.resize(n);
+  for (int64_t r = 0; r < n; ++r) steps[r] = step(x[at(r)], y[at(r)], beta);
+  pre_bar.assign(n, SoftMat{});
+  suf_bar.assign(n, SoftMat{});
+  for (int64_t r = 0; r < n; ++r) {
+    const double gr = g[at(r)];
+    if (gr == 0.0 || !std::isfinite(v[at(r)])) continue;
+    const int64_t hi = std::min(r + w, n - 1);
+    const bool split = r / W != hi / W;
+    const Window win(suf[r], split ? &pre[hi] : nullptr, beta);
+    // d u = d c0 - d c1
+    SoftMat& sb = suf_bar[r];
+    sb[0] += gr * win.w0;
+    sb[1] += gr * (1.0 - win.w0);
+    sb[2] -= gr * win.w1;
+    sb[3] -= gr * (1.0 - win.w1);
+    if (split) {
+      pre_bar[hi][0] += gr * (win.w0 - win.w1);
+      pre_bar[hi][2] += gr * (win.w1 - win.w0);
+    }
+  }
+  for (int64_t blk = 0; blk < n; blk += W) {
+    const int64_t end = std::min(blk + W, n);
+    // suf[r] = steps[r] suf[r+1]: from the block's start, where each adjoint is complete.
+    for (int64_t r = blk; r < end; ++r) {
+      SoftMat bar{};
+      if (r + 1 < end) mul_vjp(steps[r], suf[r + 1], suf_bar[r], beta, bar, suf_bar[r + 1]);
+      else bar = suf_bar[r];
+      step_vjp(x[at(r)], y[at(r)], beta, bar, gx[at(r)], gy[at(r)]);
+    }
+    // pre[r] = pre[r-1] steps[r]: from the block's end.
+    for (int64_t r = end - 1; r >= blk; --r) {
+      SoftMat bar{};
+      if (r > blk) mul_vjp(pre[r - 1], steps[r], pre_bar[r], beta, pre_bar[r - 1], bar);
+      else bar = pre_bar[r];
+      step_vjp(x[at(r)], y[at(r)], beta, bar, gx[at(r)], gy[at(r)]);
+    }
+  }
+}
+
 }  // namespace
 
 Smooth::Smooth(std::shared_ptr<const Program> program) : prog_(std::move(program)), beta_(prog_->options.beta) {
@@ -96,6 +249,8 @@ Smooth::Smooth(std::shared_ptr<const Program> program) : prog_(std::move(program
   grad_.resize(n);
   wa_.resize(n);
   wb_.resize(n);
+  pre_.resize(n);
+  suf_.resize(n);
 }
 
 void Smooth::forward(const Trace& trace, bool check_nan) {
@@ -163,16 +318,7 @@ void Smooth::forward(const Trace& trace, bool check_nan) {
             v[j] = u;
           }
         } else {
-          for (int64_t i = 0; i < M; ++i) {
-            const int64_t far = until ? std::min(i + nd.hi, M - 1) : std::max<int64_t>(i - nd.hi, 0);
-            double u = kNegInf;
-            if (until) {
-              for (int64_t j = far; j >= i; --j) u = smin2(x[j], smax2(y[j], u, beta, w), beta, w);
-            } else {
-              for (int64_t j = far; j <= i; ++j) u = smin2(x[j], smax2(y[j], u, beta, w), beta, w);
-            }
-            v[i] = u;
-          }
+          bounded_until(x, y, M, nd.hi, !until, beta, steps_, pre_[k], suf_[k], v.data());
         }
         break;
       }
@@ -256,35 +402,15 @@ void Smooth::backward(const Trace& trace, double* out) {
           double carried = 0.0;
           for (int64_t s = 0; s < M; ++s) {
             const int64_t j = until ? s : M - 1 - s;
-            const double gu = g[j] + carried;
+            const double gu = std::isfinite(v[j]) ? g[j] + carried : 0.0;  // an infinite u has gradient 0
             gx[j] += gu * wa[j];
             const double gY = gu * (1.0 - wa[j]);
             gy[j] += gY * wb[j];
             carried = gY * (1.0 - wb[j]);
           }
         } else {
-          const int64_t len = std::min<int64_t>(nd.hi, M - 1) + 1;
-          ua_.resize(len);
-          ub_.resize(len);
-          for (int64_t i = 0; i < M; ++i) {
-            if (g[i] == 0.0) continue;
-            const int64_t far = until ? std::min(i + nd.hi, M - 1) : std::max<int64_t>(i - nd.hi, 0);
-            const int64_t cnt = until ? far - i + 1 : i - far + 1;
-            // weights of the steps, index d = distance from i
-            double u = kNegInf;
-            for (int64_t d = cnt - 1; d >= 0; --d) {
-              const int64_t j = until ? i + d : i - d;
-              u = smin2(x[j], smax2(y[j], u, beta, ub_[d]), beta, ua_[d]);
-            }
-            double gu = g[i];
-            for (int64_t d = 0; d < cnt && gu != 0.0; ++d) {
-              const int64_t j = until ? i + d : i - d;
-              gx[j] += gu * ua_[d];
-              const double gY = gu * (1.0 - ua_[d]);
-              gy[j] += gY * ub_[d];
-              gu = gY * (1.0 - ub_[d]);
-            }
-          }
+          bounded_until_vjp(x, y, M, nd.hi, !until, beta, pre_[k], suf_[k], v, g, gx, gy, steps_, pre_bar_,
+                            suf_bar_);
         }
         break;
       }

@@ -15,13 +15,18 @@
 //   backward pass is the same sliding sum over the transposed window, of
 //   g_t exp(-+beta V_t), with signed weights.
 // * Until: u[j] = smin(p[j], smax(q[j], u[j+1])) from the window's end (u past the end
-//   is -inf); unbounded: one recursion over the trace, O(1) per element; bounded
-//   U[0,w]: the recursion on each window [t, t+w], O(w) per element.  The gradient runs
-//   the recursion backwards with the softmax weights of each step.
+//   is -inf).  Unbounded: one recursion over the trace, O(1) per element; its gradient
+//   runs the recursion backwards with the softmax weights of each step.  Bounded U[0,w]:
+//   in exp space each step is a Moebius map, a 2x2 matrix with positive entries, and a
+//   window's value is the product of its steps' matrices; the products slide over the
+//   trace in the same blocks as the windows (a product from each block's start and one
+//   towards its end), with the entries in the log domain: O(1) per element for any w,
+//   and the gradient back through those products, O(1) per element too.
 //
 // Everything is kept per node over the whole (padded) trace, as in grad.hpp.
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <memory>
 #include <vector>
@@ -31,6 +36,9 @@
 #include "stlrob/trace.hpp"
 
 namespace stlrob {
+
+// A 2x2 matrix {a00, a01, a10, a11} over the semiring (smin, +): the bounded until's steps (smooth.cpp).
+using SoftMat = std::array<double, 4>;
 
 class Smooth {
  public:
@@ -54,7 +62,9 @@ class Smooth {
   std::vector<std::vector<double>> val_;    // node values over the padded range
   std::vector<std::vector<double>> grad_;   // their gradients
   std::vector<std::vector<double>> wa_, wb_;  // unbounded until/since: softmax weights per step
-  std::vector<double> key_, wt_, m_, s_, gm_, gs_, hm_, hs_, ua_, ub_;  // scratch
+  std::vector<std::vector<SoftMat>> pre_, suf_;  // bounded until/since: block prefix / suffix products
+  std::vector<double> key_, wt_, m_, s_, gm_, gs_, hm_, hs_;  // scratch
+  std::vector<SoftMat> steps_, pre_bar_, suf_bar_;            // scratch
 };
 
 // Batches, as run_batch / robustness_batch / vjp_batch (bit-identical to single calls).
