@@ -82,6 +82,33 @@ def test_options_change_the_result(tmp_path, traj):
         assert (got == "-inf" and want == -np.inf) or got == pytest.approx(want)
 
 
+def test_smooth_semantics(tmp_path, traj):
+    csv = write_csv(tmp_path / "t.csv", traj)
+    smooth = stlrob.compile(PHI_RUN, semantics="smooth", temperature=10.0)
+    doc = json.loads(run("eval", PHI_RUN, str(csv), "--semantics", "smooth", "--temperature", "10", "--signal",
+                         "--format", "json").stdout)
+    assert doc["robustness"] == smooth.robustness(traj) != expected(traj)
+    np.testing.assert_array_equal(doc["signal"], smooth.signal(traj))
+    doc = json.loads(run("eval", PHI_RUN, str(csv), "--semantics", "classical", "--format", "json").stdout)
+    assert doc["robustness"] == expected(traj)
+
+
+@pytest.mark.parametrize("options", [
+    {"semantics": "smooth"},
+    {"temperature": 10.0},
+    {"semantics": "classical", "temperature": 1.0},
+    *({"semantics": "smooth", "temperature": bad} for bad in (0.0, -1.0, float("inf"), float("nan"))),
+    {"semantics": "smooth", "temperature": 1.0, "until": "strict"},
+])
+def test_bad_semantics_options_are_compiles_errors(tmp_path, traj, options):
+    # Exactly the combinations stlrob.compile refuses, with its message.
+    with pytest.raises(ValueError) as err:
+        stlrob.compile(PHI_RUN, **options)
+    args = [a for key, value in options.items() for a in (f"--{key}", str(value))]
+    out = run("eval", PHI_RUN, str(write_csv(tmp_path / "t.csv", traj)), *args)
+    assert (out.returncode, out.stdout, out.stderr) == (2, "", f"stlrob: error: {err.value}\n")
+
+
 def test_check_exit_status(tmp_path, traj):
     csv = write_csv(tmp_path / "t.csv", traj)
     assert run("eval", "G(x < 2)", str(csv), "--check").returncode == 0
@@ -109,6 +136,7 @@ def test_parse_prints_canonical_form_and_signals(tmp_path):
     (("eval", "G(x < 1)", "{nan}"), "NaN in signal 'x' at index 1"),
     (("eval", "G(x < 1)", "{plain}"), "needs --signals"),
     (("eval", "G(x < 1)", "{csv}", "--output", "{tmp}/o.npy"), "--output needs one of"),
+    (("eval", "G(x < 1)", "{csv}", "--semantics", "smooth"), "semantics='smooth' needs temperature=beta"),
     (("parse", "x == 1"), "'==' is not an STL operator"),
     (("parse", "@nowhere.stl"), "cannot read spec file"),
 ])

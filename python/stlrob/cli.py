@@ -266,7 +266,9 @@ def cmd_eval(args) -> int:
             msg = f"--signals {args.signals!r} has an empty name"
             raise UserError(msg)
         _check_unique(signals, "--signals")
-    monitor = compile(_spec_text(args.spec), boundary=args.boundary, until=args.until, rho_max=args.rho_max)
+    # compile() checks --semantics, --temperature and --until together (a ValueError: exit 2).
+    monitor = compile(_spec_text(args.spec), boundary=args.boundary, until=args.until, rho_max=args.rho_max,
+                      semantics=args.semantics, temperature=args.temperature)
     traj = load_trajectory(args.traj, signals)
     if args.series == "prefix":
         series = monitor.prefix(traj)
@@ -324,6 +326,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--until", choices=("nonstrict", "strict"), default="nonstrict")
     ev.add_argument("--rho-max", type=float, default=math.inf,
                     help="robustness of true and empty windows (default inf)")
+    ev.add_argument("--semantics", choices=("classical", "smooth"), default="classical",
+                    help="min/max (default) or log-sum-exp soft min/max (needs --temperature)")
+    ev.add_argument("--temperature", type=float, metavar="BETA",
+                    help="inverse temperature of --semantics smooth, a finite number > 0")
     ev.add_argument("--check", action="store_true", help="exit with status 1 when the formula is violated")
     ev.set_defaults(run=cmd_eval)
     pa = sub.add_parser("parse", help="print the canonical form and the signals of a formula")
