@@ -126,34 +126,37 @@ class _Builder:
         future = isinstance(f, ast.Until)
         same, other = (FUTURE, PAST) if future else (PAST, FUTURE)
 
-        # Strict form: the C++ recursion takes the term t' = t as q itself (as when a
-        # guard precedes it); the capped term min(q, rho_max) of a == 0 is added here.
         # Smooth: the recursion on the window [t, t + b - a] is the node itself (nonstrict only).
         window = INF if b is None or not self.smooth else b - a
         core = self.add(UNTIL_INF if future else SINCE_INF, p, q, hi=window)
-        if self.smooth:
-            pass
-        elif not self.strict:
-            if b is not None:  # the window on q, [0, b-a] after the shift by a
-                core = self.add(MIN, core, self.window(same, AGG_MAX, q, 0, b - a))
-        elif b is None:
-            if a == 0:
-                later = self.add(MIN, p, self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf))
-                core = self.add(MAX, self.add(MIN, q, self.add(CONST, value=self.rho_max)), later)
-        else:
-            # The later terms have a non-increasing inner min, so the window identity
-            # applies to them.
-            now = q if a > 0 else self.add(MIN, q, self.add(CONST, value=self.rho_max))
-            if b > a:
-                later = self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf)
-                later = self.add(MIN, p, self.add(MIN, later, self.window(same, AGG_MAX, q, 1, b - a)))
-                now = self.add(MAX, now, later)
-            core = now
+        if not self.smooth:
+            core = self._classical_until(core, p, q, a, b, same)
         if a == 0:
             return core
         # p must also hold on the a steps before the window opens, then shift by a.
         guard = self.window(other, AGG_MIN, p, 1, a)
         return self.window(same, AGG_MAX, self.add(MIN, guard, core), a, a)
+
+    def _classical_until(self, core: int, p: int, q: int, a: int, b, same: int) -> int:
+        """The window [a, b] of the classical until from its unbounded recursion ``core``.
+        Strict form: the C++ recursion takes the term t' = t as q itself (as when a guard
+        precedes it); the capped term min(q, rho_max) of a == 0 is added here."""
+        if not self.strict:
+            if b is not None:  # the window on q, [0, b-a] after the shift by a
+                core = self.add(MIN, core, self.window(same, AGG_MAX, q, 0, b - a))
+            return core
+        if b is None:
+            if a == 0:
+                later = self.add(MIN, p, self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf))
+                core = self.add(MAX, self.add(MIN, q, self.add(CONST, value=self.rho_max)), later)
+            return core
+        # The later terms have a non-increasing inner min, so the window identity applies to them.
+        now = q if a > 0 else self.add(MIN, q, self.add(CONST, value=self.rho_max))
+        if b > a:
+            later = self.window(same, AGG_MAX, core, 1, 1, empty=-math.inf)
+            later = self.add(MIN, p, self.add(MIN, later, self.window(same, AGG_MAX, q, 1, b - a)))
+            now = self.add(MAX, now, later)
+        return now
 
 
 def describe(label: tuple, limit: int = 200) -> str:
