@@ -88,6 +88,34 @@ class MonoWedge {
   int64_t mask_ = 0, head_ = 0, tail_ = 0;
 };
 
+// The running aggregate from the end: acc = agg(acc, x[i + a]) and out[i] = acc for i
+// from n - 1 down to 0; returns the final acc.  A plain loop is one chain of dependent
+// operations (latency-bound), so a long range is cut into kLanes segments scanned side by
+// side, after which each segment takes the aggregate of the segments after it.  On ties
+// the value met first is kept, as in the plain loop, so the result is the same bit for
+// bit (signed zeros included).
+template <Agg A, class In, class Out>
+double running_scan(In x, int64_t a, Out out, int64_t n, double acc) {
+  constexpr int64_t kLanes = 8;
+  const int64_t len = n / kLanes;
+  int64_t i = n - 1;
+  if (len < 16) {
+    for (; i >= 0; --i) out[i] = acc = better<A>(acc, x[i + a]);
+    return acc;
+  }
+  for (; i >= kLanes * len; --i) out[i] = acc = better<A>(acc, x[i + a]);  // the last n % kLanes
+  double lane[kLanes];
+  for (int64_t s = 0; s < kLanes; ++s) out[s * len + len - 1] = lane[s] = x[s * len + len - 1 + a];
+  for (int64_t k = len - 2; k >= 0; --k)
+    for (int64_t s = 0; s < kLanes; ++s) out[s * len + k] = lane[s] = better<A>(lane[s], x[s * len + k + a]);
+  for (int64_t s = kLanes - 1; s >= 0; --s) {  // lane[s]: the aggregate of segment s
+    const double later = acc;
+    for (int64_t k = s * len; k < (s + 1) * len; ++k) out[k] = better<A>(later, out[k]);
+    acc = better<A>(later, lane[s]);
+  }
+  return acc;
+}
+
 // out[i - i0] = agg of x[j] over the window [i+a, i+b] cut at `cut` (the last valid
 // index), for i in [i0, i1].  b == kInf is unbounded.  An empty window (i+a > cut) gives
 // `empty` in clip mode and x[cut] in pad mode.  Requires i0 + a >= 0 (all read indices
@@ -105,10 +133,7 @@ void window_kernel(In x, int64_t cut, int64_t i0, int64_t i1, int64_t a, int64_t
   if (b == kInf) {  // a running aggregate, scanned backwards from the cut
     double acc = x[cut];
     for (int64_t j = cut - 1; j > i + a; --j) acc = better<A>(acc, x[j]);
-    for (; i >= i0; --i) {
-      acc = better<A>(acc, x[i + a]);
-      out[i - i0] = acc;
-    }
+    running_scan<A>(x, i0 + a, out, i - i0 + 1, acc);
     return;
   }
   if (a == b) {  // a shift
@@ -125,11 +150,53 @@ void window_kernel(In x, int64_t cut, int64_t i0, int64_t i1, int64_t a, int64_t
   }
 }
 
+// out[i] = agg of base[i .. i + W - 1] for i in [0, n): one pass, the window unrolled
+// (W is small), folded from its first element on.
+template <Agg A, int W>
+void narrow_window(const double* base, int64_t n, double* out) {
+  for (int64_t i = 0; i < n; ++i) {
+    double m = base[i];
+    for (int j = 1; j < W; ++j) m = better<A>(m, base[i + j]);
+    out[i] = m;
+  }
+}
+
+// van Herk / Gil-Werman scans over blocks of w: g[j] is the aggregate from j's block
+// start to j, h[j] the one from j to its block end.  Each scan is a chain of dependent
+// operations, so kSide blocks are scanned side by side (the chains overlap) with the
+// running values in registers.
+template <Agg A>
+void block_scans(const double* x, int64_t n, int64_t w, double* g, double* h) {
+  constexpr int64_t kSide = 4;
+  int64_t blk = 0;
+  for (; blk + kSide * w <= n; blk += kSide * w) {
+    double gs[kSide], hs[kSide];
+    for (int64_t s = 0; s < kSide; ++s) {
+      const int64_t b0 = blk + s * w, e0 = b0 + w - 1;
+      g[b0] = gs[s] = x[b0];
+      h[e0] = hs[s] = x[e0];
+    }
+    for (int64_t j = 1; j < w; ++j)
+      for (int64_t s = 0; s < kSide; ++s) {
+        const int64_t b0 = blk + s * w, e0 = b0 + w - 1;
+        g[b0 + j] = gs[s] = better<A>(gs[s], x[b0 + j]);
+        h[e0 - j] = hs[s] = better<A>(hs[s], x[e0 - j]);
+      }
+  }
+  for (; blk < n; blk += w) {
+    const int64_t end = std::min(blk + w, n);
+    double acc = g[blk] = x[blk];
+    for (int64_t j = blk + 1; j < end; ++j) g[j] = acc = better<A>(acc, x[j]);
+    acc = h[end - 1] = x[end - 1];
+    for (int64_t j = end - 2; j >= blk; --j) h[j] = acc = better<A>(acc, x[j]);
+  }
+}
+
 // Sliding min/max over a whole array, branch-free (van Herk 1992; Gil and Werman
-// 1993): with blocks of the window's width w, g is the running aggregate from each
-// block's start and h the one towards its end, so any window [j, j+w-1] is
-// agg(h[j], g[j+w-1]) -- three operations per element whatever w is.  Faster than the
-// wedge on unpredictable data (no branches); the online monitor keeps the wedge.
+// 1993): with blocks of the window's width w and the scans g, h of block_scans, any
+// window [j, j+w-1] is agg(h[j], g[j+w-1]) -- three operations per element whatever w
+// is.  Faster than the wedge on unpredictable data (no branches); the online monitor
+// keeps the wedge.
 //
 // Computes out[i] = agg of x over [i+a, i+b] (future, Dir = +1) or [i-b, i-a] (past,
 // Dir = -1) cut to [0, n-1], for i in [0, n-1]; an empty window gives `empty` (clip) or
@@ -139,18 +206,18 @@ void sliding_window(const double* x, int64_t n, int64_t a, int64_t b, int Dir, B
                     double* out, double* g, double* h) {
   const int64_t w = b - a + 1;
   if (w <= 8 && n > 2 * b + 2) {
-    // Narrow windows: w passes over cache-sized chunks of the uncut middle beat three
-    // passes over memory; the ends (cut windows) go through the general path below.
+    // Narrow windows: one pass with the window unrolled beats three passes; the ends
+    // (cut windows) go through the general path below.
     const int64_t lo = Dir > 0 ? 0 : b, hi = Dir > 0 ? n - 1 - b : n - 1;  // uncut outputs
-    const int64_t first = Dir > 0 ? a : -b;  // offset of the window's first element
-    constexpr int64_t kChunk = 2048;
-    for (int64_t c0 = lo; c0 <= hi; c0 += kChunk) {
-      const int64_t c1 = std::min(hi, c0 + kChunk - 1);
-      double* o = out + c0;
-      const double* base = x + c0 + first;
-      for (int64_t i = 0; i <= c1 - c0; ++i) o[i] = base[i];
-      for (int64_t j = 1; j < w; ++j)
-        for (int64_t i = 0; i <= c1 - c0; ++i) o[i] = better<A>(o[i], base[i + j]);
+    const double* base = x + lo + (Dir > 0 ? a : -b);  // the first window's first element
+    switch (w) {
+      case 2: narrow_window<A, 2>(base, hi - lo + 1, out + lo); break;
+      case 3: narrow_window<A, 3>(base, hi - lo + 1, out + lo); break;
+      case 4: narrow_window<A, 4>(base, hi - lo + 1, out + lo); break;
+      case 5: narrow_window<A, 5>(base, hi - lo + 1, out + lo); break;
+      case 6: narrow_window<A, 6>(base, hi - lo + 1, out + lo); break;
+      case 7: narrow_window<A, 7>(base, hi - lo + 1, out + lo); break;
+      default: narrow_window<A, 8>(base, hi - lo + 1, out + lo);
     }
     // Cut windows at the two ends (at most b of them on each side), directly.
     for (int side = 0; side < 2; ++side) {
@@ -170,32 +237,22 @@ void sliding_window(const double* x, int64_t n, int64_t a, int64_t b, int Dir, B
     }
     return;
   }
-  for (int64_t blk = 0; blk < n; blk += w) {
-    const int64_t end = std::min(blk + w, n);
-    g[blk] = x[blk];
-    for (int64_t j = blk + 1; j < end; ++j) g[j] = better<A>(g[j - 1], x[j]);
-    h[end - 1] = x[end - 1];
-    for (int64_t j = end - 2; j >= blk; --j) h[j] = better<A>(h[j + 1], x[j]);
-  }
-  // The window starting at j (possibly cut to [0, n-1]).
-  auto window = [&](int64_t j) {
-    const int64_t last = std::min(j + w - 1, n - 1);
-    if (j < 0) return g[last];  // cut at the start: inside the first block
-    if (last == j + w - 1) return better<A>(h[j], g[last]);
-    return (j / w == last / w) ? h[j] : better<A>(h[j], g[last]);
-  };
-  if (Dir > 0) {  // out[i] = window starting at i + a
+  block_scans<A>(x, n, w, g, h);
+  if (Dir > 0) {  // out[i] = the window starting at i + a
     const int64_t full = std::max<int64_t>(0, std::min(n, n - w + 1 - a));  // i + b <= n - 1
     for (int64_t i = 0; i < full; ++i) out[i] = better<A>(h[i + a], g[i + b]);
+    // The others end at n - 1: inside the last block, h alone.
+    const int64_t last_block = (n - 1) / w * w;
     for (int64_t i = full; i < n; ++i) {
-      if (i + a > n - 1) out[i] = boundary == Boundary::Pad ? x[n - 1] : empty;
-      else out[i] = window(i + a);
+      const int64_t j = i + a;
+      if (j > n - 1) out[i] = boundary == Boundary::Pad ? x[n - 1] : empty;
+      else out[i] = j >= last_block ? h[j] : better<A>(h[j], g[n - 1]);
     }
-  } else {  // out[i] = window starting at i - b
-    const int64_t head = std::min(n, b);  // i - b < 0: cut at the start
+  } else {  // out[i] = the window starting at i - b
+    const int64_t head = std::min(n, b);  // i - b < 0: cut at the start, inside the first block
     for (int64_t i = 0; i < head; ++i) {
       if (i - a < 0) out[i] = boundary == Boundary::Pad ? x[0] : empty;
-      else out[i] = window(i - b);
+      else out[i] = g[std::min(i - a, n - 1)];
     }
     for (int64_t i = head; i < n; ++i) out[i] = better<A>(h[i - b], g[i - a]);
   }

@@ -265,12 +265,10 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
             else sliding_window<Agg::Max>(x, M, nd.lo, nd.hi, dir, opt.boundary, empty, out, g, h);
           } else if (dir > 0 && nd.hi == kInf && carries != nullptr) {
             // An unbounded window resumed at its exact end: V[i] = agg(x[i + a], V[i + 1]).
-            double acc = carries->value[k];
+            const double acc = carries->value[k];
             std::fill(out + carries->end[k], out + M, acc);  // past the exact end: never read
-            for (int64_t i = carries->end[k] - 1; i >= 0; --i) {
-              acc = nd.agg == Agg::Min ? std::min(acc, x[i + nd.lo]) : std::max(acc, x[i + nd.lo]);
-              out[i] = acc;
-            }
+            if (nd.agg == Agg::Min) running_scan<Agg::Min>(x, nd.lo, out, carries->end[k], acc);
+            else running_scan<Agg::Max>(x, nd.lo, out, carries->end[k], acc);
           } else if (dir > 0) {  // a shift or an unbounded window
             View<1, const double> in{x};
             View<1, double> dst{out};
