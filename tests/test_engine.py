@@ -100,14 +100,14 @@ def test_whole_trace_prefix_equals_the_streaming_monitor_over_many_chunks(formul
     "G(F(x > 1) -> F[3,inf](v < 0 U[2,9] x > 0))",  # scans nested in scans
     "F[2,5](G[1,inf](x > -1.5)) <-> G[0,40](x - v < 2)",
     "G(F[0,128](x > 0) U v > 0)",    # the largest lookahead of the smallest chunk (1024)
-    "F(G[0,512](x > -2) & v > 0)",   # the largest lookahead chunked at all (chunks of 4096)
+    "F(G[0,2048](x > -2) & v > 0)",  # the largest lookahead chunked at all (chunks of 16384)
 ])
 def test_chunked_signal_equals_the_whole_trace_evaluation(formula, boundary):
     # Long future-only traces are evaluated backwards in cache-sized chunks whose scans
     # restart from carried values (docs/engine.md); the whole-trace evaluation is the
     # reference here (itself checked against tests/reference.py on short traces).
     m = stlrob.compile(formula, signals=("x", "v"), boundary=boundary)
-    rows = np.round(RNG.normal(size=(50_000, 2)), 1)
+    rows = np.round(RNG.normal(size=(70_000, 2)), 1)  # more than four chunks of 16384
     chunked = m._core.run(stlrob._core.What.SIGNAL, rows)
     whole = m._core.run(stlrob._core.What.SIGNAL, rows, chunked=False)
     np.testing.assert_array_equal(chunked, whole)

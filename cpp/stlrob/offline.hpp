@@ -40,9 +40,10 @@ class Evaluator {
     std::vector<int64_t> grab;
     std::vector<double> grabbed;
   };
-  // Chunks of chunk_ outputs: kChunk, or more for a longer lookahead (at most kChunk / 8
-  // of the chunk, else the overlap of chunks costs more than it saves).
-  static constexpr int64_t kChunk = 1024, kMaxLookahead = 512;
+  // Chunks of chunk_ outputs: kChunk, or more for a longer lookahead (which stays at most
+  // 1/8 of the chunk, else the overlap of chunks costs more than it saves).  A chunk of
+  // the largest lookahead, 8 * 2048 samples, holds 128 KB per buffer: still in L2.
+  static constexpr int64_t kChunk = 1024, kMaxLookahead = 2048;
   // Evaluate every node over the (padded) trace; returns the root's values.  With
   // root_out (only when there is no padding) the root is written there.  keep_all (for
   // fast_prefix): only the nodes it reads and their operands, each in its own buffer.  `resume`: the
