@@ -119,9 +119,10 @@ struct Context {
     const int64_t a = nd.lo, b = nd.hi;
     const int32_t c = nd.lhs;
     const int64_t last = std::min(b, off);
-    auto fold = [&](View<1, const double> x, int64_t j) {
-      if (mx) for_range(lo, p1, [&](int64_t p) { out[p] = std::max(out[p], x[p + j]); });
-      else for_range(lo, p1, [&](int64_t p) { out[p] = std::min(out[p], x[p + j]); });
+    // out[p] = agg(from[p], x[p + j]): each pass folds one element into the windows.
+    auto fold = [&](View<1, const double> from, View<1, const double> x, int64_t j) {
+      if (mx) for_range(lo, p1, [&](int64_t p) { out[p] = std::max(from[p], x[p + j]); });
+      else for_range(lo, p1, [&](int64_t p) { out[p] = std::min(from[p], x[p + j]); });
     };
     if (a > last) {  // every window is past the cut
       if (pad) {
@@ -133,15 +134,18 @@ struct Context {
       return;
     }
     if (prog.horizon[c] == 0 && off > a) {  // one element more than at off - 1 (off <= b here)
-      const View<1, const double> prev{W[k][off - 1].data(), lo};
-      for_range(lo, p1, [&](int64_t p) { out[p] = prev[p]; });
-      fold(at(c, 0), off);
+      fold({W[k][off - 1].data(), lo}, at(c, 0), off);
       return;
     }
     const View<1, const double> first = at(c, off - a);
-    for_range(lo, p1, [&](int64_t p) { out[p] = first[p + a]; });
-    for (int64_t j = a + 1; j <= last; ++j) fold(at(c, off - j), j);
-    if (pad && b > off) fold(at(c, 0), off);  // the clamped part: the child at the cut
+    View<1, const double> from{first.p, first.off - a};  // from[p] = first[p + a]
+    const View<1, const double> self{out.p, out.off};
+    for (int64_t j = a + 1; j <= last; ++j, from = self) fold(from, at(c, off - j), j);
+    if (pad && b > off) {  // the clamped part: the child at the cut
+      fold(from, at(c, 0), off);
+      from = self;
+    }
+    if (from.p != self.p) for_range(lo, p1, [&](int64_t p) { out[p] = from[p]; });
   }
 
   // Which positions each bulk node is needed at for outputs t in [t0, t1).
@@ -191,13 +195,16 @@ struct Context {
     build(c);
     const bool mx = nd.agg == Agg::Max;
     const int64_t a = nd.lo, b = nd.hi == kInf ? kUnbounded : nd.hi, h = prog.horizon[c];
-    const View<1, const double> s{sig[c], slo};
-    double acc = run[k];  // agg of s over [a, min(b, t - h)]
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t j = t - h;
-      if (j >= a && j <= b) acc = mx ? std::max(acc, s[j]) : std::min(acc, s[j]);
-      out[t - t0] = acc;
+    // acc: agg of the child over [a, min(b, t - h)], growing for t - h in [a, b].
+    double acc = run[k];
+    const int64_t s0 = std::clamp(sat_add(a, h), t0, t1), s1 = std::clamp(sat_add(b, h) + 1, t0, t1);
+    std::fill(out, out + (s0 - t0), acc);
+    if (s1 > s0) {  // a forward scan: running_scan on the views reversed from t = s1 - 1
+      const View<-1, const double> x{sig[c] + (s1 - 1 - h - slo)};
+      const View<-1, double> o{out + (s1 - 1 - t0)};
+      acc = mx ? running_scan<Agg::Max>(x, 0, o, s1 - s0, acc) : running_scan<Agg::Min>(x, 0, o, s1 - s0, acc);
     }
+    std::fill(out + (s1 - t0), out + (t1 - t0), acc);
     run[k] = acc;
     for (int64_t off = 0; off < h; ++off) {  // j = t - off in (t - h, t] and in [a, b]
       const View<1, const double> w{W[c][off].data(), lo};
@@ -205,6 +212,7 @@ struct Context {
       if (mx) for_range(lo_t, hi_t, [&](int64_t t) { out[t - t0] = std::max(out[t - t0], w[t - off]); });
       else for_range(lo_t, hi_t, [&](int64_t t) { out[t - t0] = std::min(out[t - t0], w[t - off]); });
     }
+    const View<1, const double> s{sig[c], slo};
     for (int64_t t = t0; t < std::min(a, t1); ++t)  // the window is past the cut
       out[t - t0] = pad ? (h > 0 ? W[c][0][t - lo] : s[t]) : nd.value;
   }
