@@ -15,7 +15,9 @@ v ~ N(1, 1.5^2), i.i.d., seed 0.
 
 Before timing, a T=200 trace checks that stlrob's signal equals the NumPy baseline
 exactly (assert) and reports each peer's difference to stlrob (RTAMT's until is the
-strict [t,t') one: compared to until="strict").  A "targets" section ends the output.
+strict [t,t') one: compared to until="strict").  A "targets" section ends the output:
+at every T, phi_run's suffix and prefix against the stream of the same rounds (issue
+12: <= 3x, <= 5x) and the suffix of F[0,1000] against F[0,10] (<= 1.5x).
 
     python benchmarks/stl_speed.py --peers-python /work/venv-peers/bin/python
     python benchmarks/stl_speed.py --quick                 # T up to 1e5
@@ -387,7 +389,6 @@ def targets(results, sizes):
     Tm = max(sizes)
     at = "" if Tm == 10**6 else f" [measured at T={tlabel(Tm)}; the target is stated at T=1e6]"
     run = results["phi_run"][Tm]
-    ratio = results["F[0,1000](x>0)"][Tm]["suffix"] / results["F[0,10](x>0)"][Tm]["suffix"]
     worst = max(BENCH, key=lambda k: results[k][Tm]["push"])
     rows = []
     for T in sizes:  # against the streaming pass np.add(x, v, out=o) of the same round
@@ -396,8 +397,10 @@ def targets(results, sizes):
                      f"{r['suffix']:.2f} / {r['stream']:.2f} ns/sample = {r['suffix'] / r['stream']:.1f}x"))
         rows.append((f"T={tlabel(T)}: prefix of phi_run / stream <= 5", r["prefix"] / r["stream"], 5,
                      f"{r['prefix']:.2f} / {r['stream']:.2f} ns/sample = {r['prefix'] / r['stream']:.1f}x"))
+        wide, narrow = results["F[0,1000](x>0)"][T]["suffix"], results["F[0,10](x>0)"][T]["suffix"]
+        rows.append((f"T={tlabel(T)}: suffix of F[0,1000] / F[0,10] <= 1.5", wide / narrow, 1.5,
+                     f"{wide:.2f} / {narrow:.2f} ns/sample = {wide / narrow:.2f}x"))
     rows += [("suffix of phi_run < 5 ns/sample", run["suffix"], 5, f"{run['suffix']:.2f} ns/sample"),
-            ("suffix w=1000 / w=10 <= 1.5", ratio, 1.5, f"{ratio:.2f}x"),
             ("prefix of phi_run < 10 ns/sample", run["prefix"], 10, f"{run['prefix']:.2f} ns/sample"),
             ("online push (phi_run) < 1 us", run["push"], 1000, f"{run['push']:.0f} ns/push")]
     out = {}
