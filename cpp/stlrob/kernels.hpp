@@ -164,7 +164,7 @@ void narrow_window(const double* base, int64_t n, double* out) {
 // van Herk / Gil-Werman scans over blocks of w: g[j] is the aggregate from j's block
 // start to j, h[j] the one from j to its block end.  Each scan is a chain of dependent
 // operations, so kSide blocks are scanned side by side (the chains overlap) with the
-// running values in registers.
+// running values in registers; the last blocks go through running_scan.
 template <Agg A>
 void block_scans(const double* x, int64_t n, int64_t w, double* g, double* h) {
   constexpr int64_t kSide = 4;
@@ -183,12 +183,10 @@ void block_scans(const double* x, int64_t n, int64_t w, double* g, double* h) {
         h[e0 - j] = hs[s] = better<A>(hs[s], x[e0 - j]);
       }
   }
-  for (; blk < n; blk += w) {
+  for (; blk < n; blk += w) {  // the last blocks (all of them when 4 w > n): one at a time
     const int64_t end = std::min(blk + w, n);
-    double acc = g[blk] = x[blk];
-    for (int64_t j = blk + 1; j < end; ++j) g[j] = acc = better<A>(acc, x[j]);
-    acc = h[end - 1] = x[end - 1];
-    for (int64_t j = end - 2; j >= blk; --j) h[j] = acc = better<A>(acc, x[j]);
+    running_scan<A>(View<-1, const double>{x + end - 1}, 0, View<-1, double>{g + end - 1}, end - blk, x[blk]);
+    running_scan<A>(x + blk, 0, h + blk, end - blk, x[end - 1]);
   }
 }
 
