@@ -247,15 +247,19 @@ struct FastPrefix::State {
 FastPrefix::FastPrefix(const Program& prog) : st_(std::make_unique<State>(prog)) {
   const int32_t n = static_cast<int32_t>(prog.nodes.size());
   const Shape& shape = st_->shape;
-  // What the passes read of the slice signals: the bulk (the W arrays and the final
-  // values of top windows' children), top untils' operands, and top nodes of horizon 0
-  // (their value at position 0).
+  // What the passes read of the slice signals: the operands of bulk nodes with W arrays
+  // (horizon > 0), of top windows (their final values) and of top untils, and top nodes
+  // of horizon 0 (their value at position 0).  Not the operands of a predicate: a column
+  // that only predicates read stays in the trace (one fused pass, no copy).
   std::vector<uint8_t>& reads = st_->reads;
   reads.assign(n, 0);
   for (int32_t k = 0; k < n; ++k) {
     const Node& nd = prog.nodes[k];
-    if (shape.bulk[k] || (shape.top[k] && prog.horizon[k] == 0)) reads[k] = 1;
-    if (shape.top[k] && nd.op == Op::UntilInf) reads[nd.lhs] = reads[nd.rhs] = 1;
+    if (shape.top[k] && prog.horizon[k] == 0) reads[k] = 1;
+    const bool temporal_top = shape.top[k] && (nd.op == Op::Future || nd.op == Op::UntilInf);
+    if (temporal_top || (shape.bulk[k] && prog.horizon[k] > 0))
+      for (int32_t c : {nd.lhs, nd.rhs})
+        if (c >= 0) reads[c] = 1;
   }
 }
 
