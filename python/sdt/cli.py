@@ -276,7 +276,10 @@ def cmd_experiment(a: ExperimentArgs) -> int:
           f"{len(pending)} to run -> {plan.out}", flush=True)
     if not a.report_only:
         runner.run_plan(plan, workers=a.workers, threads=a.threads, ray=a.ray, device=a.device)
-    print(f"wrote {report.report(plan)}")
+    # The report covers every finished cell of the experiment, not only this run's
+    # --tasks/--methods: filling in one cell must not drop the others from the table.
+    whole = runner.make_plan(a.name, a.scale, seeds=a.seeds, **kw)
+    print(f"wrote {report.report(whole)}")
     return 0
 
 

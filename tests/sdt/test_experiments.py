@@ -130,3 +130,15 @@ def test_killed_driver_leaves_no_worker(tmp_path):
         time.sleep(0.2)
     os.kill(worker, signal.SIGKILL)
     pytest.fail("the worker outlived its driver by 30 s")
+
+
+def test_report_keeps_the_cells_of_earlier_subsets(data_dir):
+    # Filling in one method of a grid rewrites the report with every finished cell.
+    from sdt.cli import main
+
+    common = ["experiment", "ablation-suffix", "--scale", "smoke", "--tasks", "BallRun", "--workers", "1",
+              "--results", str(data_dir / "results"), "--runs", str(data_dir / "runs")]
+    assert main([*common, "--methods", "sdt (fixed)"]) == 0
+    assert main([*common, "--methods", "sdt (linear)"]) == 0
+    text = (data_dir / "results" / "smoke" / "ablation-suffix" / "report.md").read_text()
+    assert "| sdt (fixed) |" in text and "| sdt (linear) |" in text
