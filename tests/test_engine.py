@@ -130,3 +130,33 @@ def test_prefix_state_kept_between_episodes_does_not_leak(formula):
         fresh = stlrob.compile(formula, signals=("x", "v"))
         np.testing.assert_array_equal(batch[start:start + n], fresh.prefix(rows[start:start + n]))
         start += n
+
+
+def direct_window(x, a, b, agg, empty):
+    """agg of x over [t+a, min(t+b, T-1)] for every t (b None: to the end), directly."""
+    T = len(x)
+    last = T if b is None else b
+    return np.array([agg(x[t + a:t + last + 1]) if t + a < T else empty for t in range(T)])
+
+
+@pytest.mark.parametrize("T", [127, 128, 1001, 5003])
+def test_long_windows_and_scans_equal_direct_min_max(T):
+    # The short traces of the reference tests keep to the kernels' simple paths; long ones
+    # take the others (scans in 8 segments from 128 samples on, van Herk blocks four at a
+    # time and one at a time, chunks), here against a direct min/max on a trace with ties.
+    x = np.round(RNG.normal(size=T), 1)
+    rows, rev = x[:, None], x[::-1]
+    inf = np.inf
+    cases = [("G(x > 0)", direct_window(x, 0, None, np.min, inf)),
+             ("F(x > 0)", direct_window(x, 0, None, np.max, -inf)),
+             ("H(x > 0)", direct_window(rev, 0, None, np.min, inf)[::-1]),
+             ("O[2,2500](x > 0)", direct_window(rev, 2, 2500, np.max, -inf)[::-1])]
+    cases += [(f"F[{a},{b}](x > 0)", direct_window(x, a, b, np.max, -inf))
+              for a, b in [(1, 5), (0, 10), (3, 300), (0, 1000), (0, 2048)]]
+    for formula, expected in cases:
+        m = stlrob.compile(formula, signals=("x",))
+        np.testing.assert_array_equal(m.signal(rows), expected, err_msg=formula)
+    # Prefixes: the top window's running aggregate.
+    np.testing.assert_array_equal(stlrob.compile("G(x > 0)", signals=("x",)).prefix(rows), np.minimum.accumulate(x))
+    wide = stlrob.compile("F[0,1000](x > 0)", signals=("x",)).prefix(rows)
+    np.testing.assert_array_equal(wide, np.maximum.accumulate(x)[np.minimum(np.arange(T), 1000)])
