@@ -1,6 +1,7 @@
 """Two or more stlrob builds side by side: ns/sample of suffix and prefix, interleaved rounds.
 
     python benchmarks/stl_compare.py DIR [DIR ...] [--sizes 1e3,1e4] [--formulas "F1;F2"] [--repeat 5]
+    python benchmarks/stl_compare.py DIR DIR --check       # outputs byte for byte, no timing
 
 Each DIR holds an ``stlrob`` package with its compiled ``_core`` (e.g. ``python`` of this
 tree, or a copy of another revision's ``python/stlrob``).  The package is imported under
@@ -8,6 +9,10 @@ the name ``stlrob_<i>`` (its imports are relative), so all builds run in one pro
 call of each per round, with the streaming pass ``np.add(x, v, out=o)`` of the same
 rounds as the reference.  Best of --repeat rounds; each round takes the best of a few
 back-to-back calls.  Trace: x ~ N(0,1), v ~ N(1, 1.5^2), seed 0, one thread.
+
+--check compares signal, suffix and prefix of the builds byte for byte instead (so
+signed zeros count) on the formulas of CHECK, with each boundary and the strict until,
+on traces of 1 to 70,000 samples, normal or with ties and signed zeros.
 """
 
 import argparse
@@ -19,6 +24,13 @@ from pathlib import Path
 import numpy as np
 
 PHI_RUN = "G(x<1 & (!(v<2) -> F[1,5] v<2))"
+CHECK = [
+    PHI_RUN, "G[0,10](x<1)", "F[0,10](x>0)", "F[0,100](x>0)", "F[0,1000](x>0)", "(x>0) U[0,20] (v>0)",
+    "G(x > 0)", "F(x > 0)", "F[3,3](x>0)", "G[2,7](v>-x)", "F[1,2](x>0) & G[0,8](v<1)",
+    "G[0,9](x>0) | F[5,600](v > 0)", "H[0,5](x>0)", "O[2,40](x > v)", "H(x>0)", "O(v>0)", "(x > 0) S (v > 0)",
+    "G(F[0,3](x>0) -> H[1,4] v>0)", "F[0,2000](x>0)", "G[10,4100](x<v)", "x > 0 U v > 0", "G(x>0 U[0,8] v>0)",
+    "F[0,5](G(x>0) | v < 0)", "G[0,511](x>0)", "F[0,513](v>0)", "G(F[0,3000] x>0)", "F[0,4097](x>0)",
+]
 
 
 def load(i, directory):
@@ -39,6 +51,27 @@ def best(fn, inner):
     return out
 
 
+def check(mods):
+    rng = np.random.default_rng(0)
+    cases = differ = 0
+    for T in (1, 2, 7, 50, 300, 1000, 4097, 5000, 20000, 70000):
+        for ties in (False, True):
+            rows = rng.integers(-2, 3, (T, 2)).astype(float) if ties else rng.standard_normal((T, 2))
+            if ties:
+                rows[rng.random((T, 2)) < 0.2] = -0.0
+            for f in CHECK:
+                for kw in ({}, {"boundary": "pad"}, {"until": "strict"}):
+                    mons = [m.compile(f, signals=("x", "v"), **kw) for m in mods]
+                    for w in ("signal", "suffix", "prefix"):
+                        outs = [getattr(mon, w)(rows).tobytes() for mon in mons]
+                        cases += 1
+                        if any(o != outs[0] for o in outs[1:]):
+                            differ += 1
+                            print(f"differs: T={T} ties={ties} {f} {kw} {w}", flush=True)
+    print(f"byte comparison: {cases} cases, {differ} differ")
+    return 1 if differ else 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dirs", nargs="+", help="directories holding an stlrob package")
@@ -46,8 +79,11 @@ def main():
     ap.add_argument("--formulas", default=f"{PHI_RUN};F[0,10](x>0);F[0,1000](x>0)", help="separated by ';'")
     ap.add_argument("--outputs", default="suffix,prefix")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--check", action="store_true", help="compare the outputs byte for byte instead of timing")
     args = ap.parse_args()
     mods = [load(i, d) for i, d in enumerate(args.dirs)]
+    if args.check:
+        return check(mods)
     formulas, outputs = args.formulas.split(";"), args.outputs.split(",")
     print("builds: " + ", ".join(f"[{i}] {d}" for i, d in enumerate(args.dirs)))
     for T in (int(float(s)) for s in args.sizes.split(",")):
