@@ -1,7 +1,13 @@
 """The experiment runner: a tiny grid end to end, resume by skipping finished cells."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
+from sdt.cli import main
 from sdt.data.dataset import dataset_path, write_dataset
 from sdt.experiments import grids, report, runner
 from sdt_testdata import synthetic_dataset
@@ -104,12 +110,6 @@ for _ in pool.map(__import__("sleeper").job, [(sys.argv[1],)]):
 def test_killed_driver_leaves_no_worker(tmp_path):
     """SIGKILL of the driver (no cleanup runs) still ends its spawned workers: none keeps
     training into the run directories beside a rerun."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     (tmp_path / "sleeper.py").write_text(_SLEEPER)
     pid_file = tmp_path / "worker.pid"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
@@ -134,8 +134,6 @@ def test_killed_driver_leaves_no_worker(tmp_path):
 
 def test_report_keeps_the_cells_of_earlier_subsets(data_dir):
     # Filling in one method of a grid rewrites the report with every finished cell.
-    from sdt.cli import main
-
     common = ["experiment", "ablation-suffix", "--scale", "smoke", "--tasks", "BallRun", "--workers", "1",
               "--results", str(data_dir / "results"), "--runs", str(data_dir / "runs")]
     assert main([*common, "--methods", "sdt (fixed)"]) == 0
