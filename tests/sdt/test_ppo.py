@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from sdt.data.ppo import Lagrange, NumpyPolicy, PPOConfig, RunningNorm, gae, load_checkpoint, train
+from sdt.data.ppo import FSRL_PID, Lagrange, NumpyPolicy, PPOConfig, RunningNorm, gae, load_checkpoint, train
 
 
 def test_gae_by_hand():
@@ -36,12 +36,27 @@ def test_lagrange_multiplier_follows_cost():
     assert lag.update(100.0, math.inf) == 0.0  # unconstrained
 
 
-def test_interrupted_run_resumes_from_its_last_checkpoint(tmp_path):
+def test_pid_multiplier_by_hand():
+    lag = Lagrange(pid=(0.5, 0.1, 1.0))
+    # (episode cost, lambda): e = cost - 10, I <- max(0, I + e), lambda = max(0, .5 e + .1 I + max(0, e - e_prev))
+    for cost, expect in ((30.0, 10 + 2 + 20), (30.0, 10 + 4 + 0), (0.0, 0.0), (0.0, 0.0), (15.0, 2.5 + 2.5 + 15)):
+        assert lag.update(cost, 10.0) == pytest.approx(expect)
+    assert (lag.integral, lag.error) == pytest.approx((25.0, 5.0))
+    # the integral is projected at 0: a long safe stretch does not bank credit
+    for _ in range(10):
+        lag.update(0.0, 10.0)
+    assert lag.integral == 0.0
+    assert lag.update(10.0, 10.0) == pytest.approx(10.0)  # at the limit: only the derivative, Kd x (0 - (-10))
+    assert lag.update(100.0, math.inf) == 0.0  # unconstrained
+
+
+@pytest.mark.parametrize("pid", [None, FSRL_PID])
+def test_interrupted_run_resumes_from_its_last_checkpoint(tmp_path, pid):
     pytest.importorskip("bullet_safety_gym")
     import torch
 
     cfg = PPOConfig(task="BallRun", cost_limit=10.0, total_steps=600, steps_per_epoch=300, checkpoint_every=300,
-                    minibatch=100, update_epochs=2, seed=3)
+                    minibatch=100, update_epochs=2, seed=3, lagrange_pid=pid)
     train(cfg, tmp_path, log=lambda *_: None)
     (tmp_path / "final.pt").unlink()
     (tmp_path / "step-00000600.pt").unlink()  # killed between the checkpoints at 300 and 600
@@ -53,6 +68,8 @@ def test_interrupted_run_resumes_from_its_last_checkpoint(tmp_path):
         assert torch.equal(again["state_dict"][k], v), k
     st0, st1 = at300["train_state"], again["train_state"]
     assert st0["numpy_rng"] == st1["numpy_rng"] and st0["lagrange"] == st1["lagrange"] > 0.0
+    assert st0["lagrange_pid_state"] == st1["lagrange_pid_state"]
+    assert (st0["lagrange_pid_state"][0] > 0.0) == (pid is not None)
     assert torch.equal(st0["torch_rng"], st1["torch_rng"])
     assert torch.equal(st0["opt_pi"]["state"][0]["exp_avg"], st1["opt_pi"]["state"][0]["exp_avg"])
     assert st0["history"] == st1["history"] and len(json.loads(st0["history"])) == 1

@@ -14,7 +14,10 @@ Algorithm (Ray et al. 2019's PPO-Lagrangian, kept short):
   bootstrap from the value of their last next state, terminated ones from 0.
 * Surrogate advantage ``(A_r - lam * A_c) / (1 + lam)`` with the PPO clip objective;
   the multiplier follows ``lam <- max(0, lam + lr_lambda * (J_c - limit))`` once per
-  epoch, ``J_c`` the mean episode cost of the epoch (:class:`Lagrange`).
+  epoch, ``J_c`` the mean episode cost of the epoch (:class:`Lagrange`), or with
+  ``lagrange_pid = (Kp, Ki, Kd)`` the PID controller of Stooke et al. (2020),
+  ``lam = max(0, Kp e + Ki I + Kd max(0, e - e_prev))`` with ``e = J_c - limit`` and
+  ``I <- max(0, I + e)``, as FSRL (the library behind DSRL's data) computes it.
   ``cost_limit = inf`` is plain PPO.
 
 Checkpoints are ``torch.save`` of a dict of tensors and plain values
@@ -48,7 +51,7 @@ import numpy as np
 
 from ..io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 
-__all__ = ["PPOConfig", "Lagrange", "gae", "NumpyPolicy", "train", "load_checkpoint", "SWEEPS", "export",
+__all__ = ["PPOConfig", "Lagrange", "FSRL_PID", "gae", "NumpyPolicy", "train", "load_checkpoint", "SWEEPS", "export",
            "packaged_policies", "POLICY_DIR"]
 
 #: Where the shipped behaviour policies live: ``<POLICY_DIR>/<Task>/limit-<L>-step-<N>.npz``.
@@ -75,6 +78,7 @@ class PPOConfig:
     target_kl: float = 0.03  #: stop the epoch's passes early beyond this KL
     lagrange_lr: float = 0.05
     lagrange_init: float = 0.0
+    lagrange_pid: Optional[Tuple[float, float, float]] = None  #: (Kp, Ki, Kd): a PID multiplier instead
     init_log_std: float = -0.5
     seed: int = 0
     checkpoint_every: int = 50_000  #: env steps between checkpoints
@@ -106,16 +110,28 @@ def gae(rewards: np.ndarray, values: np.ndarray, last_value: float, gamma: float
 
 @dataclass
 class Lagrange:
-    """Projected gradient ascent on the Lagrange multiplier."""
+    """The Lagrange multiplier: projected gradient ascent, or (``pid = (Kp, Ki, Kd)``) a PID
+    controller on the constraint error, whose proportional term drops the multiplier as
+    soon as the cost is under the limit (gradient ascent must first undo its overshoot)."""
 
     lr: float = 0.05
     value: float = 0.0
+    pid: Optional[Tuple[float, float, float]] = None
+    integral: float = 0.0  #: PID: the projected running sum of errors
+    error: float = 0.0  #: PID: the last error
 
     def update(self, episode_cost: float, limit: float) -> float:
         if math.isinf(limit):
             self.value = 0.0
+            return self.value
+        e = float(episode_cost) - float(limit)
+        if self.pid is None:
+            self.value = max(0.0, self.value + self.lr * e)
         else:
-            self.value = max(0.0, self.value + self.lr * (float(episode_cost) - float(limit)))
+            kp, ki, kd = self.pid
+            self.integral = max(0.0, self.integral + e)
+            self.value = max(0.0, kp * e + ki * self.integral + kd * max(0.0, e - self.error))
+            self.error = e
         return self.value
 
 
@@ -270,7 +286,8 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     opt_pi = torch.optim.Adam(pi_params, lr=cfg.lr_pi)
     opt_v = torch.optim.Adam(list(ac.v_r.parameters()) + list(ac.v_c.parameters()), lr=cfg.lr_v)
     norm = RunningNorm(task.obs_dim)
-    lagrange = Lagrange(cfg.lagrange_lr, cfg.lagrange_init)
+    lagrange = Lagrange(cfg.lagrange_lr, cfg.lagrange_init,
+                        tuple(cfg.lagrange_pid) if cfg.lagrange_pid is not None else None)
     rng = np.random.default_rng(cfg.seed)
     history: List[EpochStats] = []
     steps = 0
@@ -284,6 +301,7 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
         norm.mean, norm.var = st["norm"]["mean"].numpy().copy(), st["norm"]["var"].numpy().copy()
         norm.count = float(st["norm"]["count"])
         lagrange.value = float(st["lagrange"])
+        lagrange.integral, lagrange.error = (float(x) for x in st.get("lagrange_pid_state", (0.0, 0.0)))
         rng.bit_generator.state = json.loads(st["numpy_rng"])
         torch.set_rng_state(st["torch_rng"])
         steps = int(ck["steps"])
@@ -304,7 +322,8 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
         state = {"opt_pi": opt_pi.state_dict(), "opt_v": opt_v.state_dict(),
                  "norm": {"mean": torch.as_tensor(norm.mean), "var": torch.as_tensor(norm.var),
                           "count": torch.tensor(norm.count, dtype=torch.float64)},
-                 "lagrange": lagrange.value, "numpy_rng": json.dumps(rng.bit_generator.state),
+                 "lagrange": lagrange.value, "lagrange_pid_state": [lagrange.integral, lagrange.error],
+                 "numpy_rng": json.dumps(rng.bit_generator.state),
                  "torch_rng": torch.get_rng_state(), "history": json.dumps([asdict(h) for h in history])}
         atomic_torch_save({"state_dict": {k: v.detach().clone() for k, v in sd.items()}, "config": asdict(cfg),
                            "steps": steps, "stats": asdict(history[-1]) if history else {},
@@ -414,17 +433,23 @@ class Sweep:
     limits: Tuple[float, ...]
     steps: int
     checkpoint_every: int
+    pid: Optional[Tuple[float, float, float]] = None  #: PPOConfig.lagrange_pid of its runs
 
 
 _LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
-#: Per task: DSRL's recipe of many constrained policies at every stage of training.
+#: FSRL's default PID gains (Kp, Ki, Kd), with which DSRL's behaviour policies were trained.
+FSRL_PID = (0.05, 0.0005, 0.1)
+#: Per task: DSRL's recipe of many constrained policies at every stage of training.  The
+#: first four sweeps (shipped) used gradient ascent on the multiplier; CarCircle's low
+#: limits collapsed under its overshoot (docs/data.md section 7), so the later ones use
+#: FSRL's PID multiplier.
 SWEEPS: Dict[str, Sweep] = {
     "BallCircle": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 500_000, 50_000),
     "BallRun": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 300_000, 30_000),
     "CarCircle": Sweep(_LIMITS, 400_000, 40_000),
-    "DroneCircle": Sweep(_LIMITS, 400_000, 40_000),
+    "DroneCircle": Sweep(_LIMITS, 400_000, 40_000, pid=FSRL_PID),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
-    "AntRun": Sweep(_LIMITS, 600_000, 60_000),
+    "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
 }
 
 
@@ -441,7 +466,7 @@ def train_sweep(task: str, runs_dir, log=print) -> Path:
         if (out / "final.pt").is_file():
             continue
         train(PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
-                        checkpoint_every=sweep.checkpoint_every), out, log=log, resume=True)
+                        checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid), out, log=log, resume=True)
     return Path(runs_dir)
 
 
@@ -515,6 +540,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p.add_argument("--steps", type=int, default=200_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50_000)
+    p.add_argument("--pid", default=None, metavar="KP,KI,KD",
+                   help=f"PID multiplier gains (FSRL's: {','.join(map(str, FSRL_PID))}); default gradient ascent")
     p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
     args = p.parse_args(args_in)
     from .dataset import data_dir
@@ -522,8 +549,16 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
     name = get_task(args.task).name
     out = args.out or data_dir() / "policies" / name / f"limit-{args.cost_limit:g}-seed-{args.seed}"
+    pid = None
+    if args.pid is not None:
+        try:
+            pid = tuple(float(x) for x in args.pid.split(","))
+        except ValueError:
+            pid = ()
+        if len(pid) != 3 or not all(math.isfinite(x) and x >= 0 for x in pid):
+            p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
     cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
-                    checkpoint_every=args.checkpoint_every)
+                    checkpoint_every=args.checkpoint_every, lagrange_pid=pid)
     train(cfg, out)
 
 
