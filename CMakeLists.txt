@@ -37,6 +37,12 @@ if(STLROB_SANITIZE)
 elseif(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   target_compile_options(_core PRIVATE -O3)
 endif()
+# No contraction of a * b + c into an FMA (GCC contracts by default where the target has
+# FMA: aarch64, -march=native, ...): results stay the same bit for bit on every CPU, and
+# the AVX2 copy of cpp/stlrob/simd.hpp computes what the baseline copy computes.
+if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+  target_compile_options(_core PRIVATE -ffp-contract=off)
+endif()
 
 # The Python files and the grammar (python/stlrob/stl.lark) go into the wheel as the package.
 install(TARGETS _core DESTINATION stlrob)

@@ -1,6 +1,5 @@
 #include "stlrob/offline.hpp"
 
-#include <Eigen/Core>
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -11,12 +10,26 @@
 #include "stlrob/online.hpp"
 #include "stlrob/parallel.hpp"
 #include "stlrob/prefix.hpp"
+#include "stlrob/simd.hpp"
 
 namespace stlrob {
 namespace {
 
-using Arr = Eigen::Map<Eigen::ArrayXd>;
-using CArr = Eigen::Map<const Eigen::ArrayXd>;
+// o[i] = f(x[i]) and o[i] = f(x[i], y[i]): plain loops, vectorized by the compiler (for
+// each clone of evaluate, see simd.hpp).
+template <class F>
+inline void map1(const double* x, int64_t n, double* o, F f) {
+  for (int64_t i = 0; i < n; ++i) o[i] = f(x[i]);
+}
+template <class F>
+inline void map2(const double* x, const double* y, int64_t n, double* o, F f) {
+  for (int64_t i = 0; i < n; ++i) o[i] = f(x[i], y[i]);
+}
+inline bool any_nan(const double* x, int64_t n) {
+  int64_t bad = 0;  // an integer mask: a bool `|=` keeps the loop scalar
+  for (int64_t i = 0; i < n; ++i) bad |= x[i] != x[i] ? -1 : 0;
+  return bad != 0;
+}
 
 // Buffer slots: node k writes slot[k]; a slot is reused once every consumer has run.
 void plan_slots(const Program& prog, std::vector<int32_t>& slot, std::vector<int32_t>& last_use) {
@@ -75,6 +88,23 @@ Evaluator::Evaluator(std::shared_ptr<const Program> program) : prog_(std::move(p
       if (c >= 0 && !fusable) other_use[c] = 1;
   }
   for (int32_t k = 0; k + 1 < n; ++k) lazy_[k] = prog_->nodes[k].op == Op::Signal && !other_use[k];
+  // A comparison with a constant on a lazy column (Sub), read only by the next node, a
+  // Min or Max (& or |) of it and a computed signal: both in one pass (no padding).
+  fuse_next_.assign(n, 0);
+  if (prog_->pad_front == 0 && prog_->pad_back == 0) {
+    for (int32_t k = 0; k + 1 < n; ++k) {
+      const Node& nd = prog_->nodes[k];
+      const Node& up = prog_->nodes[k + 1];
+      auto is_const = [&](int32_t c) { return prog_->nodes[c].op == Op::Const; };
+      if (nd.op != Op::Sub || nd.lhs == nd.rhs || !(is_const(nd.lhs) || is_const(nd.rhs))) continue;
+      const int32_t xi = is_const(nd.lhs) ? nd.rhs : nd.lhs;
+      if (!lazy_[xi] || last_use_[k] != k + 1) continue;
+      if (!(up.op == Op::Min || up.op == Op::Max) || up.lhs == up.rhs || (up.lhs != k && up.rhs != k)) continue;
+      const int32_t other = up.lhs == k ? up.rhs : up.lhs;
+      if (is_const(other) || lazy_[other]) continue;
+      fuse_next_[k] = 1;
+    }
+  }
   own_slot_.resize(n);
   for (int32_t k = 0; k < n; ++k) own_slot_[k] = k;
   if (prog_->has_future) {
@@ -152,20 +182,79 @@ void EvaluatorPool::release(std::unique_ptr<Evaluator> ev) {
 }
 
 // out[i] = op(c, x[i]) (const_left) or op(x[i], c) for a strided column x; returns the
-// first index whose result is NaN, or -1.
+// first index whose result is NaN, or -1.  The NaN flag is an integer mask (a bool `|=`
+// keeps the loop scalar), and the common strides (traces of 1-4 columns) are constants,
+// so that the compiler vectorizes the loop (strided loads as loads and shuffles).
+template <int64_t S, class F>
+int64_t fused_column_s(const double* col, int64_t stride, int64_t n, double* out, F op) {
+  const int64_t st = S > 0 ? S : stride;
+  int64_t bad = 0;
+  for (int64_t r = 0; r < n; ++r) {
+    const double v = op(col[r * st]);
+    out[r] = v;
+    bad |= v != v ? -1 : 0;
+  }
+  return bad != 0 ? first_nan(out, n) : -1;
+}
 template <class F>
 int64_t fused_column(const double* col, int64_t stride, int64_t n, double* out, F op) {
-  bool bad = false;
-  for (int64_t r = 0; r < n; ++r) {
-    const double v = op(col[r * stride]);
-    out[r] = v;
-    bad |= v != v;
+  switch (stride) {
+    case 1: return fused_column_s<1>(col, stride, n, out, op);
+    case 2: return fused_column_s<2>(col, stride, n, out, op);
+    case 3: return fused_column_s<3>(col, stride, n, out, op);
+    case 4: return fused_column_s<4>(col, stride, n, out, op);
+    default: return fused_column_s<0>(col, stride, n, out, op);
   }
-  return bad ? first_nan(out, n) : -1;
 }
+
+// out[r] = cons(pred(col[r * stride]), y[r]) (PredLeft) or cons(y[r], pred(...)); false,
+// with out unspecified, when a predicate value is NaN.
+template <int64_t S, bool PredLeft, class Pred, class Cons>
+bool fused_consumer_s(const double* col, int64_t stride, const double* y, int64_t n, double* out, Pred pred,
+                      Cons cons) {
+  const int64_t st = S > 0 ? S : stride;
+  int64_t bad = 0;
+  for (int64_t r = 0; r < n; ++r) {
+    const double p = pred(col[r * st]);
+    bad |= p != p ? -1 : 0;
+    out[r] = PredLeft ? cons(p, y[r]) : cons(y[r], p);
+  }
+  return bad == 0;
+}
+template <bool PredLeft, class Pred, class Cons>
+bool fused_consumer(const double* col, int64_t stride, const double* y, int64_t n, double* out, Pred pred,
+                    Cons cons) {
+  switch (stride) {
+    case 1: return fused_consumer_s<1, PredLeft>(col, stride, y, n, out, pred, cons);
+    case 2: return fused_consumer_s<2, PredLeft>(col, stride, y, n, out, pred, cons);
+    default: return fused_consumer_s<0, PredLeft>(col, stride, y, n, out, pred, cons);
+  }
+}
+template <bool PredLeft, class Pred>
+bool fused_consumer(Op op, const double* col, int64_t stride, const double* y, int64_t n, double* out, Pred pred) {
+  if (op == Op::Min)
+    return fused_consumer<PredLeft>(col, stride, y, n, out, pred, [](double a, double b) { return std::min(a, b); });
+  return fused_consumer<PredLeft>(col, stride, y, n, out, pred, [](double a, double b) { return std::max(a, b); });
+}
+
+#if STLROB_MULTIVERSION
+STLROB_AVX2 const double* Evaluator::evaluate_avx2(const Trace& trace, double* root_out, bool keep_all,
+                                                   const Carries* carries, Carries* grab) {
+  return evaluate_body(trace, root_out, keep_all, carries, grab);
+}
+#endif
 
 const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool keep_all, const Carries* carries,
                                   Carries* grab) {
+#if STLROB_MULTIVERSION
+  if (cpu_has_avx2()) return evaluate_avx2(trace, root_out, keep_all, carries, grab);
+#endif
+  return evaluate_body(trace, root_out, keep_all, carries, grab);
+}
+
+// The evaluation itself, inlined into both copies above.
+STLROB_ALWAYS_INLINE const double* Evaluator::evaluate_body(const Trace& trace, double* root_out, bool keep_all,
+                                                           const Carries* carries, Carries* grab) {
   const Program& prog = *prog_;
   // keep_all: every node in its own buffer, columns and constants materialized (for
   // fast_prefix, which reads every node's signal).
@@ -183,51 +272,88 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
     if (is_const(c)) std::fill_n(buf, M, prog.nodes[c].value);
     return buf;
   };
+  // Node k, a predicate with a constant on a lazy column, into out (M values).
+  auto predicate = [&](int32_t k, double* out) {
+    const Node& nd = prog.nodes[k];
+    const bool left = is_const(nd.lhs);
+    const double c = prog.nodes[left ? nd.lhs : nd.rhs].value;
+    const int32_t xi = left ? nd.rhs : nd.lhs;
+    const double* col = trace.data + prog.nodes[xi].column;
+    const int64_t st = trace.cols;
+    double* dst = out + P;
+    int64_t bad = -1;
+    switch (nd.op) {
+      case Op::Add: bad = fused_column(col, st, T, dst, [c](double v) { return v + c; }); break;
+      case Op::Sub:
+        bad = left ? fused_column(col, st, T, dst, [c](double v) { return c - v; })
+                   : fused_column(col, st, T, dst, [c](double v) { return v - c; });
+        break;
+      case Op::Mul: bad = fused_column(col, st, T, dst, [c](double v) { return v * c; }); break;
+      case Op::Div:
+        bad = left ? fused_column(col, st, T, dst, [c](double v) { return c / v; })
+                   : fused_column(col, st, T, dst, [c](double v) { return v / c; });
+        break;
+      case Op::Min: bad = fused_column(col, st, T, dst, [c](double v) { return std::min(v, c); }); break;
+      default: bad = fused_column(col, st, T, dst, [c](double v) { return std::max(v, c); });
+    }
+    if (bad >= 0) {
+      if (opt.check_nan) throw NanError(std::isnan(col[bad * st]) ? xi : k, bad);
+      zero_nans(dst, bad, T);
+    }
+    std::fill_n(out, P, out[P]);
+    std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
+  };
   for (int32_t k = 0; k < n; ++k) {
     const Node& nd = prog.nodes[k];
     if (lazy[k]) continue;  // a column read directly by its consumers
     if (keep_all && !prefix_need_[k]) continue;
+    if (!keep_all && fuse_next_[k]) continue;  // computed with node k + 1 (below)
     double* out = (k == n - 1 && root_out != nullptr) ? root_out : buffer(slot[k], M);
-    Arr o(out, M);
+    if (!keep_all && k > 0 && fuse_next_[k - 1]) {
+      // node k = Min/Max(pred, y) or (y, pred), pred = node k - 1 = c - x or x - c on a column.
+      const int32_t pk = k - 1;
+      const Node& pn = prog.nodes[pk];
+      const bool cleft = is_const(pn.lhs);
+      const double c = prog.nodes[cleft ? pn.lhs : pn.rhs].value;
+      const double* col = trace.data + prog.nodes[cleft ? pn.rhs : pn.lhs].column;
+      const bool pred_lhs = nd.lhs == pk;
+      const double* y = filled(pred_lhs ? nd.rhs : nd.lhs);
+      auto sub_l = [c](double v) { return c - v; };
+      auto sub_r = [c](double v) { return v - c; };
+      const int64_t st = trace.cols;
+      const bool ok = pred_lhs ? (cleft ? fused_consumer<true>(nd.op, col, st, y, T, out, sub_l)
+                                        : fused_consumer<true>(nd.op, col, st, y, T, out, sub_r))
+                               : (cleft ? fused_consumer<false>(nd.op, col, st, y, T, out, sub_l)
+                                        : fused_consumer<false>(nd.op, col, st, y, T, out, sub_r));
+      if (ok) {
+        if (grab != nullptr && grab->grab[k] >= 0) grab->grabbed[k] = out[grab->grab[k]];
+        continue;
+      }
+      // A NaN in the predicate: compute it on its own (it reports or zeroes the NaN), then node k.
+      predicate(pk, buffer(slot[pk], M));
+    }
     if (is_pointwise(nd.op) && is_binary(nd.op) && (is_const(nd.lhs) || is_const(nd.rhs))) {
       const bool left = is_const(nd.lhs);
       const double c = prog.nodes[left ? nd.lhs : nd.rhs].value;
       const int32_t xi = left ? nd.rhs : nd.lhs;
       if (lazy[xi]) {  // a predicate on a column: one pass over the trace
-        const double* col = trace.data + prog.nodes[xi].column;
-        const int64_t st = trace.cols;
-        double* dst = out + P;
-        int64_t bad = -1;
-        switch (nd.op) {
-          case Op::Add: bad = fused_column(col, st, T, dst, [c](double v) { return v + c; }); break;
-          case Op::Sub:
-            bad = left ? fused_column(col, st, T, dst, [c](double v) { return c - v; })
-                       : fused_column(col, st, T, dst, [c](double v) { return v - c; });
-            break;
-          case Op::Mul: bad = fused_column(col, st, T, dst, [c](double v) { return v * c; }); break;
-          case Op::Div:
-            bad = left ? fused_column(col, st, T, dst, [c](double v) { return c / v; })
-                       : fused_column(col, st, T, dst, [c](double v) { return v / c; });
-            break;
-          case Op::Min: bad = fused_column(col, st, T, dst, [c](double v) { return std::min(v, c); }); break;
-          default: bad = fused_column(col, st, T, dst, [c](double v) { return std::max(v, c); });
-        }
-        if (bad >= 0) {
-          if (opt.check_nan) throw NanError(std::isnan(col[bad * st]) ? xi : k, bad);
-          zero_nans(dst, bad, T);
-        }
-        std::fill_n(out, P, out[P]);
-        std::fill_n(out + P + T, M - P - T, out[P + T - 1]);
+        predicate(k, out);
         continue;
       }
-      CArr x(filled(xi), M);
+      const double* x = filled(xi);
       switch (nd.op) {
-        case Op::Add: o = x + c; break;
-        case Op::Sub: if (left) o = c - x; else o = x - c; break;
-        case Op::Mul: o = x * c; break;
-        case Op::Div: if (left) o = c / x; else o = x / c; break;
-        case Op::Min: o = x.min(c); break;
-        default: o = x.max(c);
+        case Op::Add: map1(x, M, out, [c](double v) { return v + c; }); break;
+        case Op::Sub:
+          if (left) map1(x, M, out, [c](double v) { return c - v; });
+          else map1(x, M, out, [c](double v) { return v - c; });
+          break;
+        case Op::Mul: map1(x, M, out, [c](double v) { return v * c; }); break;
+        case Op::Div:
+          if (left) map1(x, M, out, [c](double v) { return c / v; });
+          else map1(x, M, out, [c](double v) { return v / c; });
+          break;
+        case Op::Min: map1(x, M, out, [c](double v) { return std::min(v, c); }); break;
+        default: map1(x, M, out, [c](double v) { return std::max(v, c); });
       }
     } else {
       const double* x = nd.lhs >= 0 ? filled(nd.lhs) : nullptr;
@@ -246,16 +372,16 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
           break;
         }
         case Op::Const:  // filled in when a consumer needs the buffer (or now, for keep_all)
-          if (keep_all) o.setConstant(nd.value);
+          if (keep_all) std::fill_n(out, M, nd.value);
           break;
-        case Op::Add: o = CArr(x, M) + CArr(y, M); break;
-        case Op::Sub: o = CArr(x, M) - CArr(y, M); break;
-        case Op::Mul: o = CArr(x, M) * CArr(y, M); break;
-        case Op::Div: o = CArr(x, M) / CArr(y, M); break;
-        case Op::Neg: o = -CArr(x, M); break;
-        case Op::Abs: o = CArr(x, M).abs(); break;
-        case Op::Min: o = CArr(x, M).min(CArr(y, M)); break;
-        case Op::Max: o = CArr(x, M).max(CArr(y, M)); break;
+        case Op::Add: map2(x, y, M, out, [](double a, double b) { return a + b; }); break;
+        case Op::Sub: map2(x, y, M, out, [](double a, double b) { return a - b; }); break;
+        case Op::Mul: map2(x, y, M, out, [](double a, double b) { return a * b; }); break;
+        case Op::Div: map2(x, y, M, out, [](double a, double b) { return a / b; }); break;
+        case Op::Neg: map1(x, M, out, [](double a) { return -a; }); break;
+        case Op::Abs: map1(x, M, out, [](double a) { return std::abs(a); }); break;
+        case Op::Min: map2(x, y, M, out, [](double a, double b) { return std::min(a, b); }); break;
+        case Op::Max: map2(x, y, M, out, [](double a, double b) { return std::max(a, b); }); break;
         case Op::Future:
         case Op::Past: {
           const double empty = nd.value;  // the value of an empty window
@@ -300,7 +426,7 @@ const double* Evaluator::evaluate(const Trace& trace, double* root_out, bool kee
     }
     if (grab != nullptr && grab->grab[k] >= 0) grab->grabbed[k] = out[grab->grab[k]];
     if (nd.op == Op::Add || nd.op == Op::Sub || nd.op == Op::Mul || nd.op == Op::Div) {
-      if (o.isNaN().any()) {
+      if (any_nan(out, M)) {
         if (opt.check_nan) throw NanError(k, std::clamp<int64_t>(first_nan(out, M) - P, 0, T - 1));
         zero_nans(out, 0, M);
       }

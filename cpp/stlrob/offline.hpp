@@ -50,6 +50,11 @@ class Evaluator {
   // unbounded scans restart at resume->end from resume->value (signal_chunked).
   const double* evaluate(const Trace& trace, double* root_out = nullptr, bool keep_all = false,
                          const Carries* resume = nullptr, Carries* grab = nullptr);
+  // evaluate's body, and its copy compiled for AVX2 (simd.hpp): evaluate picks one.
+  const double* evaluate_body(const Trace& trace, double* root_out, bool keep_all, const Carries* resume,
+                              Carries* grab);
+  const double* evaluate_avx2(const Trace& trace, double* root_out, bool keep_all, const Carries* resume,
+                              Carries* grab);
   void signal_chunked(const Trace& trace, double* out);
   double* buffer(int32_t slot, int64_t size);  // uninitialized, reused between calls
   double* scratch(int32_t which, int64_t size);
@@ -61,6 +66,7 @@ class Evaluator {
   int64_t scratch_cap_[2] = {0, 0};
   std::vector<int32_t> slot_, last_use_;
   std::vector<uint8_t> lazy_;
+  std::vector<uint8_t> fuse_next_;  // a predicate computed inside the next node's pass
   std::vector<int32_t> own_slot_;
   std::unique_ptr<FastPrefix> fast_prefix_;  // null: the streaming monitor gives prefixes
   // keep_all (for fast_prefix): which nodes to compute, and which signals stay lazy.

@@ -192,7 +192,18 @@ struct Context {
   // last h positions (the W arrays).
   void top_window(int32_t k, const Node& nd, int64_t t0, int64_t t1, double* out) {
     const int32_t c = nd.lhs;
-    build(c);
+    // A child Min/Max (G(p & q), F(p | q), ...) whose W arrays nothing has built is folded
+    // in from its operands' arrays as it is computed (the same operations, one pass less
+    // per offset); with padding, the windows past the cut read W[c][0] (below).
+    const Node& cn = prog.nodes[c];
+    const bool inline_child = (cn.op == Op::Min || cn.op == Op::Max) && !built[c] && prog.horizon[c] > 0 &&
+                              !(pad && nd.lo > 0);
+    if (inline_child) {
+      build(cn.lhs);
+      build(cn.rhs);
+    } else {
+      build(c);
+    }
     const bool mx = nd.agg == Agg::Max;
     const int64_t a = nd.lo, b = nd.hi == kInf ? kUnbounded : nd.hi, h = prog.horizon[c];
     // acc: agg of the child over [a, min(b, t - h)], growing for t - h in [a, b].
@@ -207,8 +218,25 @@ struct Context {
     std::fill(out + (s1 - t0), out + (t1 - t0), acc);
     run[k] = acc;
     for (int64_t off = 0; off < h; ++off) {  // j = t - off in (t - h, t] and in [a, b]
-      const View<1, const double> w{W[c][off].data(), lo};
       const int64_t lo_t = std::max(t0, a + off), hi_t = std::min(t1, sat_add(b, off) + 1);
+      if (inline_child) {
+        const View<1, const double> x = at(cn.lhs, off), y = at(cn.rhs, off);
+        auto fold = [&](auto agg, auto op) {
+          for_range(lo_t, hi_t, [&](int64_t t) { out[t - t0] = agg(out[t - t0], op(x[t - off], y[t - off])); });
+        };
+        auto mn = [](double u, double v) { return std::min(u, v); };
+        auto mxf = [](double u, double v) { return std::max(u, v); };
+        if (mx) {
+          if (cn.op == Op::Max) fold(mxf, mxf);
+          else fold(mxf, mn);
+        } else if (cn.op == Op::Max) {
+          fold(mn, mxf);
+        } else {
+          fold(mn, mn);
+        }
+        continue;
+      }
+      const View<1, const double> w{W[c][off].data(), lo};
       if (mx) for_range(lo_t, hi_t, [&](int64_t t) { out[t - t0] = std::max(out[t - t0], w[t - off]); });
       else for_range(lo_t, hi_t, [&](int64_t t) { out[t - t0] = std::min(out[t - t0], w[t - off]); });
     }
