@@ -160,7 +160,12 @@ def test_killed_driver_resumes(cluster, reference, tmp_path):
     kept = {p: p.read_bytes() for p in map(plan.result_path, plan.cells) if p.is_file()}
     assert 1 <= len(kept) < len(plan.cells), "the driver was killed mid-grid"
     rerun = _sdt_experiment(tmp_path, cluster)
-    out, err = rerun.communicate(timeout=120)
+    try:  # a bound for a loaded machine, as above; on a timeout the pipes are still closed
+        out, err = rerun.communicate(timeout=600)
+    finally:
+        if rerun.poll() is None:
+            rerun.kill()
+            rerun.communicate()
     assert rerun.returncode == 0, err
     assert f"3 cells, {len(kept)} done, {3 - len(kept)} to run" in out
     assert {p: p.read_bytes() for p in kept} == kept  # finished cells are not redone
