@@ -146,6 +146,13 @@ def test_trajectory_forms_agree(pair, mode):
     same_bits(m.signal(S.as_structured(trace, m.signals[::-1])), rows)
     # a dict may be given in any key order
     same_bits(m.signal({n: trace[n] for n in reversed(m.signals)}), rows)
+    # array layouts that are not the core's (C-contiguous native float64) are converted,
+    # and the one that is passes through unchanged: the same bits either way
+    a = S.as_rows(trace, m.signals)
+    if a.shape[1]:
+        for variant in (np.asfortranarray(a), a.astype(">f8"), np.repeat(a, 2, axis=1)[:, ::2]):
+            same_bits(m.signal(variant), rows)
+            same_bits(m.suffix(variant), m.suffix(a))
     # compiling the text gives the same monitor as compiling the tree
     text_monitor = compile_(str(f), *mode)
     assert text_monitor.signals == m.signals

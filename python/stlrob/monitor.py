@@ -430,6 +430,9 @@ def _lengths(lengths) -> List[int]:
     return out
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _asarray(x) -> np.ndarray:
     """np.asarray, except that the masked entries of a masked array become NaN (missing
     samples: an error by default, NaN outputs with nan="propagate")."""
@@ -459,6 +462,9 @@ def _mapping_sample(sample: Mapping, signals) -> np.ndarray:
 
 def as_rows(traj: Trajectory, signals: Sequence[str]) -> np.ndarray:
     """Normalize a trajectory to a C-contiguous (T, len(signals)) float64 array."""
+    if (type(traj) is np.ndarray and traj.dtype is _F64 and traj.ndim == 2 and traj.shape[1] == len(signals)
+            and traj.shape[0] and traj.flags.c_contiguous):
+        return traj  # already what the core takes (the checks below cost most of a short call)
     if isinstance(traj, np.ndarray) and traj.dtype.names is not None:
         traj = {name: traj[name] for name in traj.dtype.names}
     if isinstance(traj, Mapping):
