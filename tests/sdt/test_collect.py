@@ -129,21 +129,21 @@ def test_cli_end_to_end(tmp_path):
 def test_find_checkpoints_skips_duplicate_final(tmp_path):
     from sdt.data.collect import find_checkpoints
 
-    run = tmp_path / "policies" / "AntRun" / "limit-inf-seed-0"
+    run = tmp_path / "policies" / "DroneReach" / "limit-inf-seed-0"
     run.mkdir(parents=True)
     for name in ("step-00100000.pt", "step-00200000.pt", "final.pt"):
         (run / name).write_bytes(name.encode())
-    other = tmp_path / "policies" / "AntRun" / "short"
+    other = tmp_path / "policies" / "DroneReach" / "short"
     other.mkdir()
     (other / "final.pt").write_bytes(b"x")
-    names = [(p.parent.name, p.name) for p in find_checkpoints("AntRun", tmp_path)]
+    names = [(p.parent.name, p.name) for p in find_checkpoints("DroneReach", tmp_path)]
     assert names == [("limit-inf-seed-0", "step-00100000.pt"), ("limit-inf-seed-0", "step-00200000.pt"),
                      ("short", "final.pt")]
     from sdt.data.ppo import packaged_policies
 
     shipped = packaged_policies("BallRun")  # no user policies for BallRun here: only the shipped ones
     assert find_checkpoints("BallRun", tmp_path) == shipped and all(p.suffix == ".npz" for p in shipped)
-    assert packaged_policies("AntRun") == []  # (the AntRun names above are all the user's)
+    assert packaged_policies("DroneReach") == []  # (the DroneReach names above are all the user's)
 
 
 def test_knobs_and_shipped_policy_episodes(tmp_path):
