@@ -25,10 +25,10 @@ from .algos.conditioning import TOKENS, Online
 from .algos.registry import Histories, restore_learner
 from .config import arg
 from .data.episodes import EnvPool, EpisodeRecorder
+from .data.relabel import TARGET_SUFFIX_FLOOR
 from .data.tasks import get_task
 from .errors import CheckpointError
 from .io import load_checkpoint
-from .train import TARGET_SUFFIX_FLOOR
 
 SCHEDULES = ("fixed", "linear", "mean", "max")
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never reuse the collection seeds
@@ -93,7 +93,7 @@ def load_policy(path, device: str = "cpu") -> Policy:
 
 def default_targets(task, meta: dict, source: str = "data"):
     """(target return, target suffix): the paper's per task (Appendix A), or the training
-    data's (sdt.train.data_targets), falling back to the paper's without safe episodes."""
+    data's (sdt.data.relabel.data_targets), falling back to the paper's without safe episodes."""
     if source not in ("data", "paper"):
         msg = f"targets must be 'data' or 'paper', got {source!r}"
         raise ValueError(msg)

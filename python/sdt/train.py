@@ -20,6 +20,7 @@ import torch
 from .algos.registry import ALGOS, build_learner, get_algo
 from .algos.sequences import Normalizer, Sequences, robustness_weights
 from .config import arg
+from .data.relabel import data_targets
 from .io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 from .scales import get_scale
 
@@ -202,31 +203,6 @@ def train(cfg: TrainConfig, data=None, progress: bool = True,
 
 
 CHECKPOINT_KEYS = ("model", "optimizer", "scheduler", "numpy_rng", "torch_rng", "step", "meta")
-
-
-#: The smallest data target suffix: a margin inside the safe set.  Chosen on BallCircle
-#: (validation seed, the 24k checkpoint's alignment grid at the data's target return:
-#: rate 0.7 / 0.9 / 0.8 / 0.4 at target suffix 0.014 / 0.05 / 0.1 / 0.2; docs/results.md)
-#: and applied unchanged to every task; on the data it is near the mean suffix of the
-#: satisfying episodes (BallCircle 0.033, BallRun 0.054).
-TARGET_SUFFIX_FLOOR = 0.05
-
-
-def data_targets(rl, top: float = 0.2, floor: float = TARGET_SUFFIX_FLOOR) -> dict:
-    """Evaluation targets from the data, both from the same episodes: the satisfying
-    episodes whose return is in the top `top` share of the satisfying returns.  The target
-    return is their median return, the target suffix their median robustness (suffix at
-    t = 0), floored at `floor` (a positive margin, :data:`TARGET_SUFFIX_FLOOR`).  So the
-    pair asks for what those episodes did together, at least a margin inside the safe
-    set.  The paper's per-task targets were chosen for DSRL's datasets (`--targets paper`)."""
-    R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
-    if R.size == 0:
-        return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
-    best = R >= np.quantile(R, 1 - top)
-    return {"return": float(np.median(R[best])), "suffix": float(max(np.median(S[best]), floor)),
-            "episodes": int(best.sum()),
-            "rule": f"median return and median suffix (floored at {floor:g}) of the top {int(100 * top)}% "
-                    f"(by return) of the satisfying episodes"}
 
 
 def safe_suffix_stats(rl, ds) -> dict:

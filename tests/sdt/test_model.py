@@ -316,7 +316,8 @@ def test_evaluation_records_match_an_offline_recomputation(tmp_path, tiny_data):
 def test_safe_suffix_statistics_per_step():
     from types import SimpleNamespace
 
-    from sdt.train import data_targets, safe_suffix_stats
+    from sdt.data.relabel import data_targets
+    from sdt.train import safe_suffix_stats
 
     rl = SimpleNamespace(satisfied=np.array([True, False, True]), suffix=np.array([1.0, 2, 3, 9, 9, 4, np.inf]),
                          episode_return=np.array([10.0, 50.0, 30.0]), robustness=np.array([1.0, 9.0, 4.0]))

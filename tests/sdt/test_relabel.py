@@ -150,3 +150,26 @@ def test_spearman_against_a_direct_rank_formula():
     assert spearman(a, 3 * a + 1) == pytest.approx(1.0) and spearman(a, -a) == pytest.approx(-1.0)
     assert spearman([1, 1, 2, 2], [1, 2, 3, 4]) == pytest.approx(np.corrcoef([0.5, 0.5, 2.5, 2.5], [0, 1, 2, 3])[0, 1])
     assert np.isnan(spearman([1, 2], [2, 1])) and np.isnan(spearman([1, 1, 1], [1, 2, 3]))
+
+
+def test_target_coverage_counts_the_episodes_that_reach_the_targets():
+    """The data report's target section against a count by hand: targets from the top
+    20 % of the satisfying episodes by return (returns 5 and 6: median return 5.5, median
+    suffix 0.031 floored at 0.05); the unsatisfying episode (return 9) is never counted."""
+    from types import SimpleNamespace
+
+    from sdt.data.report import coverage_row, target_coverage
+
+    rl = SimpleNamespace(satisfied=np.array([True] * 6 + [False]),
+                         episode_return=np.array([1.0, 2, 3, 4, 5, 6, 9]),
+                         robustness=np.array([0.5, 0.4, 0.3, 0.004, 0.002, 0.06, -0.1]))
+    c = target_coverage(rl)
+    assert (c["targets"]["return"], c["targets"]["suffix"]) == (5.5, 0.05)
+    # return >= 5.5: return 6 only (suffix 0.06); suffix >= 0.05: returns 1, 2, 3 and 6
+    assert (c["reach_return"], c["largest_margin_at_return"]) == (1, 0.06)
+    assert (c["reach_margin"], c["largest_return_at_margin"], c["both"]) == (4, 6.0, 1)
+    assert coverage_row(c) == "| 6 / 0.050 | 1, 0.060 | 4, 6 | 1 |"
+    rl.robustness[5] = 0.01  # the best episode loses its margin: nothing does both
+    assert target_coverage(rl)["both"] == 0
+    none = SimpleNamespace(satisfied=np.zeros(2, bool), episode_return=np.ones(2), robustness=-np.ones(2))
+    assert coverage_row(target_coverage(none)) == "| - | - | - | - |"

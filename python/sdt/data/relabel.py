@@ -38,7 +38,8 @@ from ..io import PathLike, atomic_write_bytes
 from .dataset import Dataset, data_dir
 from .tasks import RELABEL_WINDOW, get_task
 
-__all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION"]
+__all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION",
+           "TARGET_SUFFIX_FLOOR", "data_targets"]
 
 #: Bump when the meaning of a cached field changes.
 RELABEL_VERSION = 1
@@ -273,3 +274,28 @@ def relabel(
         _save(out, path)
         out.timings["cache_io_s"] = time.perf_counter() - t0
     return out
+
+
+#: The smallest data target suffix: a margin inside the safe set.  Chosen on BallCircle
+#: (validation seed, the 24k checkpoint's alignment grid at the data's target return:
+#: rate 0.7 / 0.9 / 0.8 / 0.4 at target suffix 0.014 / 0.05 / 0.1 / 0.2; docs/results.md)
+#: and applied unchanged to every task; on the data it is near the mean suffix of the
+#: satisfying episodes (BallCircle 0.033, BallRun 0.054).
+TARGET_SUFFIX_FLOOR = 0.05
+
+
+def data_targets(rl, top: float = 0.2, floor: float = TARGET_SUFFIX_FLOOR) -> dict:
+    """Evaluation targets from the data, both from the same episodes: the satisfying
+    episodes whose return is in the top `top` share of the satisfying returns.  The target
+    return is their median return, the target suffix their median robustness (suffix at
+    t = 0), floored at `floor` (a positive margin, :data:`TARGET_SUFFIX_FLOOR`).  So the
+    pair asks for what those episodes did together, at least a margin inside the safe
+    set.  The paper's per-task targets were chosen for DSRL's datasets (`--targets paper`)."""
+    R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
+    if R.size == 0:
+        return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
+    best = R >= np.quantile(R, 1 - top)
+    return {"return": float(np.median(R[best])), "suffix": float(max(np.median(S[best]), floor)),
+            "episodes": int(best.sum()),
+            "rule": f"median return and median suffix (floored at {floor:g}) of the top {int(100 * top)}% "
+                    f"(by return) of the satisfying episodes"}

@@ -18,10 +18,10 @@ import numpy as np
 
 from ..io import PathLike, atomic_path, atomic_write_bytes
 from .dataset import Dataset
-from .relabel import Relabeled, relabel, relabel_costs, run_lengths
+from .relabel import Relabeled, data_targets, relabel, relabel_costs, run_lengths
 from .tasks import RELABEL_WINDOW, get_task
 
-__all__ = ["ClaimCheck", "check_claim", "summary", "write_report", "figure"]
+__all__ = ["ClaimCheck", "check_claim", "summary", "target_coverage", "write_report", "figure"]
 
 REASONS = {
     "five_then_recover": "cost > 0 but satisfied: a violation run of exactly 5 steps that then recovers; "
@@ -174,6 +174,35 @@ def diversity(ds: Dataset, rel: Relabeled) -> dict:
     return out
 
 
+def target_coverage(rel: Relabeled) -> dict:
+    """Where the data's evaluation targets (:func:`sdt.data.relabel.data_targets`) sit in the
+    data: of the satisfying episodes, those that reach the target return (and the largest
+    margin among them), those that keep the target margin (and the largest return among
+    them), and those that do both.  None doing both means the pair asks for more than any
+    episode did."""
+    t = data_targets(rel)
+    if t["return"] is None:
+        return {"targets": t}
+    R, S = rel.episode_return[rel.satisfied], rel.robustness[rel.satisfied]
+    high, wide = R >= t["return"], S >= t["suffix"]
+    return {"targets": t, "reach_return": int(high.sum()), "reach_margin": int(wide.sum()),
+            "largest_margin_at_return": float(S[high].max()) if high.any() else None,
+            "largest_return_at_margin": float(R[wide].max()) if wide.any() else None,
+            "both": int((high & wide).sum())}
+
+
+def coverage_row(c: dict) -> str:
+    t = c["targets"]
+    if t["return"] is None:
+        return "| - | - | - | - |"
+    return (f"| {t['return']:.0f} / {t['suffix']:.3f} | {c['reach_return']}, {_fmt(c['largest_margin_at_return'], 3)} "
+            f"| {c['reach_margin']}, {_fmt(c['largest_return_at_margin'], 0)} | {c['both']} |")
+
+
+COVERAGE_HEADER = ("| target return / suffix | satisfying episodes with return >= target: count, largest suffix "
+                   "| with suffix >= target: count, largest return | both |\n|---|---|---|---|")
+
+
 def figure(ds: Dataset, rel: Relabeled, path: PathLike) -> Path:
     """Paper Figure 5 for one dataset: relabeled cost vs reward, suffix(t=0) vs reward."""
     import matplotlib
@@ -243,6 +272,13 @@ def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
         "|---|---|---|---|",
         _diversity_row(diversity(ds, rel)),
         "",
+        "## The evaluation targets in the data",
+        "",
+        f"Rule: {data_targets(rel)['rule']}.",
+        "",
+        COVERAGE_HEADER,
+        coverage_row(target_coverage(rel)),
+        "",
         "## Claim: cumulative relabeled cost = 0 <=> prefix robustness at the episode end > 0",
         "",
         "| cost rule | episodes | agree | disagree | reasons |",
@@ -277,4 +313,4 @@ def write_report(ds: Dataset, out_dir: PathLike, cost_rule: str = "paper", cache
     text += f"\n![Figure 5 for {ds.task}]({png.name})\n"
     atomic_write_bytes(md, text.encode())
     return {"png": png, "markdown": md, "summary": summary(ds, rel), "diversity": diversity(ds, rel),
-            "checks": checks, "text": text}
+            "targets": target_coverage(rel), "checks": checks, "text": text}
