@@ -149,6 +149,7 @@ def test_trajectory_forms_agree(pair, mode):
     # array layouts that are not the core's (C-contiguous native float64) are converted,
     # and the one that is passes through unchanged: the same bits either way
     a = S.as_rows(trace, m.signals)
+    assert m.rows(a) is a
     if a.shape[1]:
         for variant in (np.asfortranarray(a), a.astype(">f8"), np.repeat(a, 2, axis=1)[:, ::2]):
             same_bits(m.signal(variant), rows)
