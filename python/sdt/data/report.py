@@ -199,8 +199,14 @@ def coverage_row(c: dict) -> str:
             f"| {c['reach_margin']}, {_fmt(c['largest_return_at_margin'], 0)} | {c['both']} |")
 
 
-COVERAGE_HEADER = ("| target return / suffix | satisfying episodes with return >= target: count, largest suffix "
-                   "| with suffix >= target: count, largest return | both |\n|---|---|---|---|")
+COVERAGE_COLUMNS = ("target return / suffix", "satisfying episodes with return >= target: count, largest suffix",
+                    "with suffix >= target: count, largest return", "both")
+
+
+def coverage_header(*first: str) -> List[str]:
+    """The two header lines of a table of :func:`coverage_row` rows (after `first` columns)."""
+    cols = (*first, *COVERAGE_COLUMNS)
+    return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
 
 
 def figure(ds: Dataset, rel: Relabeled, path: PathLike) -> Path:
@@ -276,7 +282,7 @@ def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
         "",
         f"Rule: {data_targets(rel)['rule']}.",
         "",
-        COVERAGE_HEADER,
+        *coverage_header(),
         coverage_row(target_coverage(rel)),
         "",
         "## Claim: cumulative relabeled cost = 0 <=> prefix robustness at the episode end > 0",

@@ -171,7 +171,7 @@ def run_data(scale: str = "cpu", root: Path = Path("results"), tasks: Optional[S
              ray: Optional[str] = None) -> Path:
     """Figure 5 and the dataset statistics beside DSRL's and the paper's."""
     from ..data.dataset import load_dataset
-    from ..data.report import COVERAGE_HEADER, coverage_row, write_report
+    from ..data.report import coverage_header, coverage_row, write_report
     from ..data.tasks import get_task
 
     preset = get_scale(scale).experiment["data_preset"]
@@ -201,9 +201,8 @@ def run_data(scale: str = "cpu", root: Path = Path("results"), tasks: Optional[S
                      f"| {d['safe_return_span']:.2f} |")
         figures.append(f"![{task}]({task}/{Path(res['png']).name})")
         coverage.append(f"| {task} " + coverage_row(res["targets"]))
-    header = COVERAGE_HEADER.split("\n")
     lines += ["", "Where the evaluation targets (`sdt.data.relabel.data_targets`) sit in the data:", "",
-              "| task " + header[0], "|---" + header[1], *coverage, ""] + figures
+              *coverage_header("task"), *coverage, ""] + figures
     path = out / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
     return path
