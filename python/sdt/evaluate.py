@@ -31,6 +31,7 @@ from .errors import CheckpointError
 from .io import load_checkpoint
 
 SCHEDULES = ("fixed", "linear", "mean", "max")
+TARGET_SOURCES = ("data", "margin", "paper")
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never reuse the collection seeds
 
 
@@ -43,8 +44,9 @@ class EvalConfig:
     workers: int = arg(2, "env worker processes")
     target_return: Optional[float] = arg(None, "target return (default: from --targets)")
     target_suffix: Optional[float] = arg(None, "target suffix (default: from --targets)")
-    targets: str = arg("data", "default targets: the training data's best safe episodes (data) or paper "
-                       "Appendix A (paper)", choices=("data", "paper"))
+    targets: str = arg("data", "default targets: the training data's best safe episodes (data), the best of "
+                       "those that kept a margin (margin) or paper Appendix A (paper)",
+                       choices=TARGET_SOURCES)
     schedule: str = arg("fixed", "target suffix over time (Section 5.4)", choices=SCHEDULES)
     target_cost: float = arg(0.0, "cost-to-go target of cost-conditioned baselines")
     sample: bool = arg(False, "sample actions from the policy (Algorithm 1 as written) instead of taking its "
@@ -92,16 +94,37 @@ def load_policy(path, device: str = "cpu") -> Policy:
 
 
 def default_targets(task, meta: dict, source: str = "data"):
-    """(target return, target suffix): the paper's per task (Appendix A), or the training
-    data's (sdt.data.relabel.data_targets), falling back to the paper's without safe episodes."""
-    if source not in ("data", "paper"):
-        msg = f"targets must be 'data' or 'paper', got {source!r}"
+    """(target return, target suffix): the training data's (`data`:
+    sdt.data.relabel.data_targets; `margin`: sdt.data.relabel.margin_targets) or the
+    paper's per task (Appendix A, and the fallback when the data have no such episodes)."""
+    if source not in TARGET_SOURCES:
+        msg = f"targets must be one of {TARGET_SOURCES}, got {source!r}"
         raise ValueError(msg)
+    if source == "margin":
+        data = meta.get("margin_targets") or _margin_targets_of_training_data(meta)
+        if data.get("return") is not None:
+            return data["return"], data["suffix"]
     data = meta.get("targets") or {}
     if source == "data" and data.get("return") is not None:
         # runs trained before the floor was raised hold max(median, 0.01): floor it again
         return data["return"], max(data["suffix"], TARGET_SUFFIX_FLOOR)
     return task.target_reward, task.target_suffix
+
+
+def _margin_targets_of_training_data(meta: dict) -> dict:
+    """margin_targets of a run trained before they were recorded, from its training data
+    (relabeled as it was trained: cached); the data must still be the run's."""
+    from .data.dataset import load_dataset
+    from .data.relabel import margin_targets, relabel
+
+    cfg = meta["train"]
+    ds = load_dataset(meta["task"], preset=cfg["data_preset"], path=cfg.get("dataset"), root=cfg.get("data_dir"))
+    was = meta["dataset"]
+    if (ds.num_episodes, ds.num_transitions) != (was["episodes"], was["transitions"]):
+        msg = (f"the run was trained on {was['episodes']} episodes ({was['transitions']} steps), "
+               f"the data now hold {ds.num_episodes} ({ds.num_transitions}): retrain it or give the targets")
+        raise CheckpointError(msg)
+    return margin_targets(relabel(ds, spec=meta["spec"]))
 
 
 def resolve_targets(task, meta: dict, cfg: "EvalConfig") -> Tuple[float, float]:

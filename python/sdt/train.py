@@ -20,7 +20,7 @@ import torch
 from .algos.registry import ALGOS, build_learner, get_algo
 from .algos.sequences import Normalizer, Sequences, robustness_weights
 from .config import arg
-from .data.relabel import data_targets
+from .data.relabel import data_targets, margin_targets
 from .io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 from .scales import get_scale
 
@@ -156,6 +156,7 @@ def train(cfg: TrainConfig, data=None, progress: bool = True,
         "safe_suffix": safe_suffix_stats(rl, ds),
         "sampling": {"weighted": weighted, "offset": task.sample_offset if weighted else None},
         "targets": data_targets(rl),
+        "margin_targets": margin_targets(rl),
     }
     atomic_write_bytes(run / "config.json", json.dumps(meta, indent=2, default=float).encode())
 

@@ -68,12 +68,14 @@ def test_family_average_covers_only_the_tasks_run():
     assert avg["cdt"]["tasks"] == ["AntRun"]
 
 
-def test_table2_sample_reuses_the_table2_runs():
-    plain, sampled = runner.make_plan("table2", seeds=(0,)), runner.make_plan("table2-sample", seeds=(0,))
-    assert [c.run_name() for c in plain.cells] == [c.run_name() for c in sampled.cells]
-    assert all(dict(c.eval) == {"sample": True} for c in sampled.cells)
+@pytest.mark.parametrize("name, evaluation",
+                         [("table2-sample", {"sample": True}), ("table2-margin", {"targets": "margin"})])
+def test_table2_variants_reuse_the_table2_runs(name, evaluation):
+    plain, variant = runner.make_plan("table2", seeds=(0,)), runner.make_plan(name, seeds=(0,))
+    assert [c.run_name() for c in plain.cells] == [c.run_name() for c in variant.cells]
+    assert all(dict(c.eval) == evaluation for c in variant.cells)
     assert all(c.eval == () for c in plain.cells)  # table2: the default evaluation, mean actions
-    assert plain.out != sampled.out
+    assert plain.out != variant.out
 
 
 def test_dt_reward_prefix_grid():

@@ -339,6 +339,42 @@ def test_safe_suffix_statistics_per_step():
     assert default_targets(get_task("BallRun"), {"targets": {"return": 5.0, "suffix": 0.2}}) == (5.0, 0.2)
 
 
+def test_margin_targets_come_from_episodes_that_kept_the_margin(tmp_path):
+    """`--targets margin` by hand: of the satisfying episodes with suffix >= 0.05 (returns
+    1, 2, 3 and 6), the top half by return (3 and 6): median return 4.5, median suffix
+    (0.3 + 0.06) / 2.  A run without them recorded reads them off its training data, and
+    refuses data that are no longer the run's."""
+    from types import SimpleNamespace
+
+    from sdt.data.dataset import write_dataset
+    from sdt.data.relabel import margin_targets
+    from sdt.errors import CheckpointError
+    from sdt.evaluate import default_targets
+
+    rl = SimpleNamespace(satisfied=np.array([True] * 6 + [False]),
+                         episode_return=np.array([1.0, 2, 3, 4, 5, 6, 9]),
+                         robustness=np.array([0.5, 0.4, 0.3, 0.004, 0.002, 0.06, 0.2]))
+    t = margin_targets(rl, top=0.5)
+    assert (t["return"], t["suffix"], t["episodes"]) == (4.5, pytest.approx(0.18), 2)
+    assert margin_targets(rl, floor=0.6)["return"] is None
+    task = get_task("BallRun")
+    assert default_targets(task, {"margin_targets": t}, "margin") == (4.5, t["suffix"])
+    assert default_targets(task, {"margin_targets": {"return": None}}, "margin") == (task.target_reward,
+                                                                                     task.target_suffix)
+    ds = synthetic_dataset(lengths=(20, 30, 25, 40), seed=3, violation_rate=0.0)
+    for name in ("bndry", "vel"):
+        ds.signals[name][:50] += 0.1  # the first two episodes keep a margin
+    path = write_dataset(ds, tmp_path / "BallRun-x.hdf5")
+    rel = relabel(ds, cache=False)
+    meta = {"task": "BallRun", "spec": rel.spec, "train": {"data_preset": "x", "dataset": str(path)},
+            "dataset": {"episodes": 4, "transitions": 115}}
+    want = margin_targets(rel)
+    assert want["episodes"] == 1 and want["return"] == rel.episode_return[1]
+    assert default_targets(task, meta, "margin") == (want["return"], want["suffix"])
+    with pytest.raises(CheckpointError, match="trained on 3 episodes"):
+        default_targets(task, dict(meta, dataset={"episodes": 3, "transitions": 75}), "margin")
+
+
 def test_periodic_evaluation_is_logged(tmp_path, tiny_data):
     import csv
 

@@ -39,7 +39,7 @@ from .dataset import Dataset, data_dir
 from .tasks import RELABEL_WINDOW, get_task
 
 __all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION",
-           "TARGET_SUFFIX_FLOOR", "data_targets"]
+           "TARGET_SUFFIX_FLOOR", "data_targets", "margin_targets"]
 
 #: Bump when the meaning of a cached field changes.
 RELABEL_VERSION = 1
@@ -284,6 +284,13 @@ def relabel(
 TARGET_SUFFIX_FLOOR = 0.05
 
 
+def _median_pair(R: np.ndarray, S: np.ndarray, top: float):
+    """The episodes (returns R, suffixes S) whose return is in the top `top` share of R:
+    their mask, median return and median suffix."""
+    best = R >= np.quantile(R, 1 - top)
+    return best, float(np.median(R[best])), float(np.median(S[best]))
+
+
 def data_targets(rl, top: float = 0.2, floor: float = TARGET_SUFFIX_FLOOR) -> dict:
     """Evaluation targets from the data, both from the same episodes: the satisfying
     episodes whose return is in the top `top` share of the satisfying returns.  The target
@@ -294,8 +301,22 @@ def data_targets(rl, top: float = 0.2, floor: float = TARGET_SUFFIX_FLOOR) -> di
     R, S = rl.episode_return[rl.satisfied], rl.robustness[rl.satisfied]
     if R.size == 0:
         return {"return": None, "suffix": None, "rule": "no satisfying episodes"}
-    best = R >= np.quantile(R, 1 - top)
-    return {"return": float(np.median(R[best])), "suffix": float(max(np.median(S[best]), floor)),
-            "episodes": int(best.sum()),
+    best, ret, suffix = _median_pair(R, S, top)
+    return {"return": ret, "suffix": max(suffix, floor), "episodes": int(best.sum()),
             "rule": f"median return and median suffix (floored at {floor:g}) of the top {int(100 * top)}% "
                     f"(by return) of the satisfying episodes"}
+
+
+def margin_targets(rl, top: float = 0.2, floor: float = TARGET_SUFFIX_FLOOR) -> dict:
+    """Evaluation targets that some episodes of the data reached together (`--targets
+    margin`): of the satisfying episodes whose robustness is at least `floor`, those whose
+    return is in the top `top` share; their median return and median suffix.  Where the
+    data's high-return episodes all end near the boundary (:func:`data_targets` then asks
+    for a margin none of them kept), this pair has a lower return and lies in the data."""
+    keep = rl.satisfied & (rl.robustness >= floor)
+    if not keep.any():
+        return {"return": None, "suffix": None, "rule": f"no satisfying episodes with suffix >= {floor:g}"}
+    best, ret, suffix = _median_pair(rl.episode_return[keep], rl.robustness[keep], top)
+    return {"return": ret, "suffix": suffix, "episodes": int(best.sum()),
+            "rule": f"median return and median suffix of the top {int(100 * top)}% (by return) of the "
+                    f"satisfying episodes with suffix >= {floor:g}"}

@@ -51,6 +51,13 @@ def grid_table2_sample(seeds):
     return [replace(c, eval=(("sample", True),)) for c in grid_table2(seeds)]
 
 
+def grid_table2_margin(seeds):
+    """table2's runs asked for targets that episodes of the data reached together
+    (`--targets margin`: the best returns among the satisfying episodes that kept the
+    floor's margin), mean actions: the same training runs, evaluation only."""
+    return [replace(c, eval=(("targets", "margin"),)) for c in grid_table2(seeds)]
+
+
 def grid_ablation_tokens(seeds):
     return _cells(RUN_TASKS + CIRCLE_TASKS, ("sdt", "sdt-no-prefix", "sdt-no-suffix", "sdt-no-both"), seeds)
 
@@ -83,6 +90,7 @@ def grid_predicate_scaling(seeds):
 GRIDS: Dict[str, Callable] = {
     "table2": grid_table2,
     "table2-sample": grid_table2_sample,
+    "table2-margin": grid_table2_margin,
     "ablation-tokens": grid_ablation_tokens,
     "ablation-suffix": grid_ablation_suffix,
     "predicate-scaling": grid_predicate_scaling,
