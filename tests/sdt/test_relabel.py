@@ -168,8 +168,9 @@ def test_target_coverage_counts_the_episodes_that_reach_the_targets():
     # return >= 5.5: return 6 only (suffix 0.06); suffix >= 0.05: returns 1, 2, 3 and 6
     assert (c["reach_return"], c["largest_margin_at_return"]) == (1, 0.06)
     assert (c["reach_margin"], c["largest_return_at_margin"], c["both"]) == (4, 6.0, 1)
-    assert coverage_row(c) == "| 6 / 0.050 | 1, 0.060 | 4, 6 | 1 |"
+    # margin targets: of returns 1, 2, 3 and 6 (suffix >= 0.05), the top 20 % is return 6 alone
+    assert coverage_row(c) == "| 6 / 0.050 | 1, 0.060 | 4, 6 | 1 | 6 / 0.060 (1) |"
     rl.robustness[5] = 0.01  # the best episode loses its margin: nothing does both
     assert target_coverage(rl)["both"] == 0
     none = SimpleNamespace(satisfied=np.zeros(2, bool), episode_return=np.ones(2), robustness=-np.ones(2))
-    assert coverage_row(target_coverage(none)) == "| - | - | - | - |"
+    assert coverage_row(target_coverage(none)) == "| - | - | - | - | - |"

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..io import PathLike, atomic_path, atomic_write_bytes
 from .dataset import Dataset
-from .relabel import Relabeled, data_targets, relabel, relabel_costs, run_lengths
+from .relabel import Relabeled, data_targets, margin_targets, relabel, relabel_costs, run_lengths
 from .tasks import RELABEL_WINDOW, get_task
 
 __all__ = ["ClaimCheck", "check_claim", "summary", "target_coverage", "write_report", "figure"]
@@ -180,27 +180,29 @@ def target_coverage(rel: Relabeled) -> dict:
     margin among them), those that keep the target margin (and the largest return among
     them), and those that do both.  None doing both means the pair asks for more than any
     episode did."""
-    t = data_targets(rel)
+    t, m = data_targets(rel), margin_targets(rel)
     if t["return"] is None:
-        return {"targets": t}
+        return {"targets": t, "margin": m}
     R, S = rel.episode_return[rel.satisfied], rel.robustness[rel.satisfied]
     high, wide = R >= t["return"], S >= t["suffix"]
-    return {"targets": t, "reach_return": int(high.sum()), "reach_margin": int(wide.sum()),
+    return {"targets": t, "margin": m, "reach_return": int(high.sum()), "reach_margin": int(wide.sum()),
             "largest_margin_at_return": float(S[high].max()) if high.any() else None,
             "largest_return_at_margin": float(R[wide].max()) if wide.any() else None,
             "both": int((high & wide).sum())}
 
 
 def coverage_row(c: dict) -> str:
-    t = c["targets"]
+    t, m = c["targets"], c["margin"]
     if t["return"] is None:
-        return "| - | - | - | - |"
+        return "| - | - | - | - | - |"
+    margin = "-" if m["return"] is None else f"{m['return']:.0f} / {m['suffix']:.3f} ({m['episodes']})"
     return (f"| {t['return']:.0f} / {t['suffix']:.3f} | {c['reach_return']}, {_fmt(c['largest_margin_at_return'], 3)} "
-            f"| {c['reach_margin']}, {_fmt(c['largest_return_at_margin'], 0)} | {c['both']} |")
+            f"| {c['reach_margin']}, {_fmt(c['largest_return_at_margin'], 0)} | {c['both']} | {margin} |")
 
 
 COVERAGE_COLUMNS = ("target return / suffix", "satisfying episodes with return >= target: count, largest suffix",
-                    "with suffix >= target: count, largest return", "both")
+                    "with suffix >= target: count, largest return", "both",
+                    "margin targets (return / suffix, episodes)")
 
 
 def coverage_header(*first: str) -> List[str]:

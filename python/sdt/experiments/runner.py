@@ -201,7 +201,8 @@ def run_data(scale: str = "cpu", root: Path = Path("results"), tasks: Optional[S
                      f"| {d['safe_return_span']:.2f} |")
         figures.append(f"![{task}]({task}/{Path(res['png']).name})")
         coverage.append(f"| {task} " + coverage_row(res["targets"]))
-    lines += ["", "Where the evaluation targets (`sdt.data.relabel.data_targets`) sit in the data:", "",
+    lines += ["", "Where the evaluation targets (`sdt.data.relabel.data_targets`) sit in the data, and the "
+              "targets the data hold (`sdt.data.relabel.margin_targets`, `--targets margin`):", "",
               *coverage_header("task"), *coverage, ""] + figures
     path = out / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
