@@ -142,3 +142,26 @@ def test_report_keeps_the_cells_of_earlier_subsets(data_dir):
     assert main([*common, "--methods", "sdt (linear)"]) == 0
     text = (data_dir / "results" / "smoke" / "ablation-suffix" / "report.md").read_text()
     assert "| sdt (fixed) |" in text and "| sdt (linear) |" in text
+
+
+def test_table2_reports_show_sdts_episodes_in_the_data(data_dir, monkeypatch):
+    """A table2-family report draws, per task with SDT cells and data on this machine,
+    SDT's evaluation episodes over the training data's; the cell records the targets it
+    was asked for (margin targets: from the run's config; these data have none)."""
+    import json
+
+    from sdt.data.tasks import get_task
+
+    plan = runner.make_plan("table2-margin", "smoke", root=data_dir / "results", runs=data_dir / "runs",
+                            tasks=["BallRun"], methods=["sdt"], seeds=(0,))
+    runner.run_plan(plan, workers=1, progress=False)
+    (res,) = report.load_results(plan)
+    config = json.loads((data_dir / "runs" / "smoke" / "BallRun" / "sdt" / "seed0" / "config.json").read_text())
+    assert config["margin_targets"]["return"] is None  # no episode of these data keeps 0.05: the paper's targets
+    task = get_task("BallRun")
+    assert res["targets"] == {"return": task.target_reward, "suffix": task.target_suffix}
+    text = report.report(plan).read_text()
+    assert "## SDT's episodes in the data" in text and "(BallRun-episodes.png)" in text
+    assert (plan.out / "BallRun-episodes.png").stat().st_size > 1000
+    monkeypatch.setenv("SDT_DATA_DIR", str(data_dir / "elsewhere"))  # no data here: no figure, still a report
+    assert "SDT's episodes" not in report.report(plan).read_text()

@@ -124,6 +124,8 @@ def report(plan: Plan) -> Path:
             lines += [table_markdown(rows, task, lambda m, t=task: _paper_text(t, m)), ""]
     if plan.name == "predicate-scaling":
         lines += ["## Table 3 (Run tasks)", "", predicate_scaling_table(plan), ""]
+    if plan.name.startswith("table2"):
+        lines += _episode_figures(plan, results)
     png = _bar_plot(stats, order, plan.out / "summary.png", plan.name)
     if png:
         lines += [f"![{plan.name}](summary.png)", ""]
@@ -159,6 +161,68 @@ def _bar_plot(stats, order, path: Path, title: str) -> Optional[Path]:
         ax.set_title(f"{key} (mean over tasks)")
     fig.suptitle(title)
     fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
+    """Per task with SDT cells: where SDT's evaluation episodes land among the training
+    data's episodes (return against robustness, as Figure 5's right panel), with both
+    target pairs of the data; tasks whose data are not on this machine are left out."""
+    from ..data.dataset import load_dataset
+    from ..data.relabel import relabel
+
+    preset = get_scale(plan.scale).experiment["data_preset"]
+    lines = []
+    for task in ALL_TASKS:
+        cells = [r for r in results if r["cell"]["task"] == task and r["cell"]["algo"] == "sdt"]
+        if not cells:
+            continue
+        try:
+            rel = relabel(load_dataset(task, preset=preset))
+        except FileNotFoundError:
+            continue
+        png = episodes_figure(task, rel, cells, plan.out / f"{task}-episodes.png", plan.name)
+        lines += [f"![{task}: SDT's episodes in the data]({png.name})", ""]
+    return ["## SDT's episodes in the data", "",
+            "Each evaluation episode of SDT (return, robustness) over the training data's episodes, with the "
+            "targets of `--targets data` and `--targets margin`.", "", *lines] if lines else []
+
+
+def episodes_figure(task: str, rel, cells: List[dict], path: Path, title: str) -> Path:
+    """Return against robustness: the data's episodes, SDT's evaluation episodes (one
+    colour per seed) and the two target pairs (sdt.data.relabel)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..data.relabel import data_targets, margin_targets
+
+    fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+    sat = rel.satisfied
+    R, S = rel.episode_return, rel.robustness
+    ax.scatter(S[~sat], R[~sat], s=5, alpha=0.3, c="tab:red", label="data: violates")
+    ax.scatter(S[sat], R[sat], s=5, alpha=0.4, c="tab:blue", label="data: satisfies")
+    colours = ("k", "tab:orange", "tab:green", "tab:purple", "tab:brown")  # not the data's red and blue
+    for i, r in enumerate(sorted(cells, key=lambda r: r["cell"]["seed"])):
+        eps = r["episodes"]
+        ax.scatter([e["robustness"] for e in eps], [e["return"] for e in eps], s=22, marker="x", linewidths=1,
+                   c=colours[i % len(colours)], label=f"SDT seed {r['cell']['seed']}")
+    for t, marker, name in ((data_targets(rel), "*", "data"), (margin_targets(rel), "D", "margin")):
+        if t["return"] is not None:
+            ax.scatter([t["suffix"]], [t["return"]], s=150, marker=marker, c="gold", edgecolors="k", zorder=5,
+                       label=f"targets {name}: {t['return']:.0f} / {t['suffix']:.3f}")
+    ax.axvline(0.0, color="k", lw=0.8)
+    lo = min(-0.3, float(np.nanmin([e["robustness"] for r in cells for e in r["episodes"]])))
+    ax.set_xlim(lo, max(0.3, float(S[sat].max()) if sat.any() else 0.3))
+    ax.set_xlabel("robustness (suffix at t=0)")
+    ax.set_ylabel("episode return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="lower left", markerscale=0.6)
+    ax.set_title(f"{task} ({title}): SDT's episodes in the data", fontsize=9)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
