@@ -342,8 +342,18 @@ def test_untainted_outputs_ignore_the_nans(case, rho_max, boundary, until):
     tainted["online"] = tainted["prefix"]
     for what, values in got.items():
         assert np.array_equal(np.isnan(values), tainted[what]), (what, values, tainted[what])
-    # Replace the NaN signal values, twice: untainted outputs are the reference's, and
-    # bit for bit the default engine's, on both; where those differ the output is NaN.
+    # Replace the NaN signal values, twice: untainted outputs are the reference's and the
+    # default engine's on both, and bit for bit the default engine's with the NaNs
+    # replaced by 0 (the sign of a zero may otherwise differ: see the next test); where
+    # the two replacements differ the output is NaN.
+    try:
+        zeros = engine_outputs(stlrob.compile(f, boundary=boundary, until=until, rho_max=rho_max),
+                               np.where(np.isnan(rows), 0.0, rows))
+    except ValueError:  # arithmetic NaN (inf - inf) with the zeros: the default engine refuses it
+        zeros = None
+    for what, values in (got.items() if zeros is not None else ()):
+        ok = ~np.isnan(values)
+        assert values[ok].tobytes() == zeros[what][ok].tobytes(), (what, values, zeros[what])
     expected = []
     for r in replaced:
         try:
@@ -356,7 +366,7 @@ def test_untainted_outputs_ignore_the_nans(case, rho_max, boundary, until):
         for what, values in got.items():
             ok = ~np.isnan(values)
             assert np.array_equal(values[ok], ref[what][ok]), (what, values, ref[what])
-            assert values[ok].tobytes() == plain[what][ok].tobytes(), (what, values, plain[what])
+            assert np.array_equal(values[ok], plain[what][ok]), (what, values, plain[what])
         expected.append(ref)
     for what, values in got.items():
         differ = expected[0][what] != expected[1][what]
@@ -464,12 +474,25 @@ def test_division_by_signed_zero():
 _ZEROS = st.sampled_from([0.0, -0.0, 1.0, -1.0])
 
 
+def test_a_bounded_until_tie_at_zero():
+    # The case that showed the sign of a zero may come from outside the window: at t = 0
+    # the until ties +0 with -0; the NaN at t = 2 is outside [0, 1] and does not taint it.
+    m, plain = propagate("(true U[0,1] (0 < y)) & (y < 0)"), stlrob.compile("(true U[0,1] (0 < y)) & (y < 0)")
+    got = m.signal({"y": arr(0.0, -0.0, nan)})
+    assert np.isnan(got[1:]).all() and got[0] == 0.0
+    same(got[:1], plain.signal({"y": arr(0.0, -0.0, 0.0)})[:1])  # the bits of NaN -> 0
+    for c in (-0.0, 2.0, -2.0):
+        assert plain.signal({"y": arr(0.0, -0.0, c)})[0] == 0.0  # the value, whatever the sign
+
+
 @settings(max_examples=S.examples(150), suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(f=S.formulas(3).filter(lambda g: len(g.signals()) > 0), mode=st.sampled_from(MODES), data=st.data())
 def test_untainted_bits_with_signed_zeros(f, mode, data):
-    # Ties between 0.0 and -0.0 are where a min/max could pick its bits from a value it
-    # does not depend on (the bounded until reads p U q past its window): untainted
-    # outputs keep the bits of the default engine whatever the NaNs are replaced by.
+    # Ties between 0.0 and -0.0 are where a min/max can pick its bits from a value it does
+    # not depend on: the bounded until's lowering min(p U q, F[0,b] q) reads p U q past
+    # its window, so `true U[0,1] (0 < y)` on y = (0, -0, c) is +0 or -0 at t = 0 as c
+    # varies.  Untainted outputs are the default engine's value whatever the NaNs are
+    # replaced by, and its bits when they are replaced by 0 (as the propagating engine does).
     names = f.signals()
     n = data.draw(st.integers(1, 8))
     rows = np.array(data.draw(st.lists(st.lists(_ZEROS, min_size=len(names), max_size=len(names)), min_size=n,
@@ -483,4 +506,6 @@ def test_untainted_bits_with_signed_zeros(f, mode, data):
         ok = ~np.isnan(got)
         for c in (0.0, -0.0, 2.0, -2.0):
             expected = getattr(plain, what)(np.where(np.isnan(rows), c, rows))
-            assert got[ok].tobytes() == expected[ok].tobytes(), (what, c, got, expected)
+            assert np.array_equal(got[ok], expected[ok]), (what, c, got, expected)
+            if c == 0.0 and not np.signbit(c):
+                assert got[ok].tobytes() == expected[ok].tobytes(), (what, c, got, expected)
