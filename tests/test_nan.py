@@ -350,10 +350,10 @@ def test_untainted_outputs_ignore_the_nans(case, rho_max, boundary, until):
         zeros = engine_outputs(stlrob.compile(f, boundary=boundary, until=until, rho_max=rho_max),
                                np.where(np.isnan(rows), 0.0, rows))
     except ValueError:  # arithmetic NaN (inf - inf) with the zeros: the default engine refuses it
-        zeros = None
-    for what, values in (got.items() if zeros is not None else ()):
-        ok = ~np.isnan(values)
-        assert values[ok].tobytes() == zeros[what][ok].tobytes(), (what, values, zeros[what])
+        zeros = {}
+    for what, want in zeros.items():
+        ok = ~np.isnan(got[what])
+        assert got[what][ok].tobytes() == want[ok].tobytes(), (what, got[what], want)
     expected = []
     for r in replaced:
         try:
