@@ -10,6 +10,7 @@ duplicate names, non-regular files).
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import resource
@@ -376,12 +377,22 @@ def test_text_past_the_length_limit_is_a_positioned_error(n):
 def test_texts_at_the_length_limit_round_trip_or_are_refused(shape):
     text, limit = fuzz.at_limit(shape), stlrob.parser.MAX_FORMULA_CHARS
     assert limit - 20 < len(text) <= limit
-    t0 = time.process_time()
-    try:
-        f = stlrob.parse(text)
-    except stlrob.STLSyntaxError as err:
-        f = err
-    assert time.process_time() - t0 < SLOW, shape
+    def parse():
+        try:
+            return stlrob.parse(text)
+        except stlrob.STLSyntaxError as err:
+            return err
+
+    # The bound catches superlinear parsing (a quadratic one takes minutes here), not noise:
+    # the faster of two parses, each after a collection, so that a GC pass over the
+    # earlier tests' garbage is not counted (one CI run took 1.15 s, the usual is 0.3 s).
+    spent = []
+    for _ in range(2):
+        gc.collect()
+        t0 = time.process_time()
+        f = parse()
+        spent.append(time.process_time() - t0)
+    assert min(spent) < SLOW, (shape, spent)
     if isinstance(f, stlrob.STLSyntaxError):
         # Compact text can print longer than the limit (spaces, parentheses, numbers
         # written out); such a formula is refused, so that every accepted one parses back.
