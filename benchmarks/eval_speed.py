@@ -12,7 +12,9 @@ Rows (env steps per second of wall time, the fastest of ``--rounds``):
 - sdt eval: :func:`sdt.evaluate.evaluate` of the policy (its windows, forward pass, the
   episode recorders and the online monitor), one seed of ``--episodes`` episodes, start-up
   (worker processes, one env per slot) included;
-- rollout: the same rollout once the pool's envs exist (a second seed in one pool).
+- rollout: the same rollout once the pool's envs exist (a second seed in one pool);
+- policy-bound: that rollout's steps over the time spent in ``policy.act`` alone (its
+  windows and forward passes), a bound on the rollout however the env stepping overlaps.
 
 The goal is rollout >= 0.7 of raw.  Without ``--run`` a cpu-scale SDT is trained for a few
 steps on the BallRun ``--data-preset`` dataset in $SDT_DATA_DIR (its weights do not
@@ -67,22 +69,42 @@ def pool_rate(task: str, episodes: int, workers: int) -> float:
         return steps / (time.perf_counter() - t)
 
 
+def timed_act(policy) -> list:
+    """Make `policy.act` add its wall time to the returned one-element list."""
+    act, spent = policy.act, [0.0]
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        out = act(*args, **kwargs)
+        spent[0] += time.perf_counter() - t
+        return out
+
+    policy.act = timed
+    return spent
+
+
 def eval_rates(run: Path, episodes: int, workers: int):
-    """(whole `evaluate` call, its rollouts once the envs exist) in env steps/s.
+    """(whole `evaluate` call, its rollouts once the envs exist, the policy alone) in env steps/s.
 
     The first number is what `sdt eval` gives: it includes starting the workers and
     building an env per slot (each pybullet env takes a few tenths of a second).  The
-    second is the lock-step rollout of a second seed in the same pool."""
+    second is the lock-step rollout of a second seed in the same pool.  The third is
+    that rollout's steps over the time its process spent choosing actions (the policy's
+    windows and forward passes): the rollout can be no faster, however well the env
+    stepping overlaps with it."""
     cfg = EvalConfig(episodes=episodes, seeds=(0,), workers=workers)
     res = evaluate(run, cfg, progress=False)
     whole = sum(e["length"] for e in res["episodes"]) / res["wall_s"]
     policy = load_policy(run)
+    spent = timed_act(policy)
     with EnvPool("BallRun", workers, slots=episodes, reset_noise=cfg.reset_noise) as pool:
         rollout(policy, cfg, 0, pool, list(range(episodes)))  # builds the envs
+        spent[0] = 0.0
         t = time.perf_counter()
         records = rollout(policy, cfg, 1, pool, list(range(episodes)))
-        steady = sum(r["length"] for r in records) / (time.perf_counter() - t)
-    return whole, steady
+        steps = sum(r["length"] for r in records)
+        steady = steps / (time.perf_counter() - t)
+    return whole, steady, steps / spent[0]
 
 
 def trained_run(data_preset: str, where: Path) -> Path:
@@ -108,17 +130,19 @@ def main() -> None:
         run = args.run or trained_run(args.data_preset, Path(tmp))
         task = "BallRun"
         print("| workers | raw env steps/s (1 process) | pool steps/s | sdt eval steps/s (with start-up) "
-              "| rollout steps/s (envs built) | rollout / raw | rollout / pool |")
-        print("|---|---|---|---|---|---|---|")
+              "| rollout steps/s (envs built) | rollout / raw | rollout / pool | policy-bound steps/s "
+              "| policy-bound / raw |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for workers in [int(w) for w in args.workers.split(",")]:
-            best = {"raw": 0.0, "pool": 0.0, "whole": 0.0, "steady": 0.0}
+            best = {"raw": 0.0, "pool": 0.0, "whole": 0.0, "steady": 0.0, "policy": 0.0}
             for _ in range(args.rounds):  # interleaved, so that a busy spell hits all of them alike
                 best["raw"] = max(best["raw"], raw_rate(task, max(2, args.episodes // 4)))
                 best["pool"] = max(best["pool"], pool_rate(task, args.episodes, workers))
-                whole, steady = eval_rates(run, args.episodes, workers)
-                best["whole"], best["steady"] = max(best["whole"], whole), max(best["steady"], steady)
+                for key, rate in zip(("whole", "steady", "policy"), eval_rates(run, args.episodes, workers)):
+                    best[key] = max(best[key], rate)
             print(f"| {workers} | {best['raw']:.0f} | {best['pool']:.0f} | {best['whole']:.0f} | {best['steady']:.0f} "
-                  f"| {best['steady'] / best['raw']:.2f} | {best['steady'] / best['pool']:.2f} |", flush=True)
+                  f"| {best['steady'] / best['raw']:.2f} | {best['steady'] / best['pool']:.2f} "
+                  f"| {best['policy']:.0f} | {best['policy'] / best['raw']:.2f} |", flush=True)
 
 if __name__ == "__main__":
     main()

@@ -10,7 +10,10 @@ dataset of BallRun is in $SDT_DATA_DIR, synthetic windows of the BallRun shapes
 otherwise; then the loss, backward, gradient clip and AdamW step of ``learner.update``),
 samples/s, the FLOPs of one step counted by torch's FlopCounterMode, hence GFLOP/s,
 beside the GFLOP/s of a dense float32 matmul measured in the same process right before,
-and their ratio.
+and their ratio.  A floor line follows each row group: one step's matrix products,
+attention kernels and AdamW update replayed on their own (`kernel_floor`), the least
+time any eager implementation of the step on these kernels could take, against what
+the goals need.
 
 Every measurement runs in a fresh process.  ``--baseline DIR`` adds the same rows for
 another checkout (``git worktree add /tmp/sdt-base dec1012``: the landed code), its
@@ -81,6 +84,63 @@ def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
     return flop / (time.perf_counter() - t), flop / (time.process_time() - c)
 
 
+# The kernels a step cannot do without in eager PyTorch: its matrix products, attention
+# and the AdamW update.
+KERNELS = {"gemm": ("mm", "addmm", "bmm", "baddbmm"),
+           "attention": ("_scaled_dot_product_flash_attention_for_cpu",
+                         "_scaled_dot_product_flash_attention_for_cpu_backward"),
+           "optimizer": ("_fused_adamw_",)}
+
+
+def kernel_floor(update, batch: dict, rounds: int = 5, reps: int = 5) -> dict:
+    """Seconds per step of one step's KERNELS alone.  Every call of them in a real step
+    (forward, backward and optimizer) is recorded with its inputs and then replayed on
+    its own, back to back, keeping the fastest of `rounds`.  Everything else (the
+    elementwise ops, layer norms, gradient clipping, the Python) is left out, and the
+    replayed inputs stay in cache, so this is a lower bound on the step time of any eager
+    float32 implementation of the same model and optimizer."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def frozen(a):
+        if isinstance(a, (list, tuple)):
+            return type(a)(frozen(x) for x in a)
+        return a.detach().clone() if isinstance(a, torch.Tensor) else a
+
+    kind_of = {name: kind for kind, names in KERNELS.items() for name in names}
+
+    class Record(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            kind = kind_of.get(func.overloadpacket.__name__)
+            if kind is not None:
+                self.calls.append((kind, func, frozen(args), {k: frozen(v) for k, v in kwargs.items()}))
+            return func(*args, **kwargs)
+
+    with Record() as rec:
+        update(batch)
+    out = {}
+    for kind in KERNELS:
+        calls = [(f, a, k) for of, f, a, k in rec.calls if of == kind]
+        best = float("inf")
+        for _ in range(rounds):
+            t = time.perf_counter()
+            for _ in range(reps):
+                for f, a, k in calls:
+                    f(*a, **k)
+            best = min(best, (time.perf_counter() - t) / reps)
+        with FlopCounterMode(display=False) as fc:
+            for f, a, k in calls:
+                f(*a, **k)
+        out[kind], out[kind + "_calls"], out[kind + "_flops"] = best, len(calls), fc.get_total_flops()
+    return out
+
+
 def measure(preset: str, threads: int, steps: int, batch: int, data_preset: str) -> dict:
     """Time `steps` training steps of the code tree on sys.path; a dict of the results."""
     import torch
@@ -112,7 +172,8 @@ def measure(preset: str, threads: int, steps: int, batch: int, data_preset: str)
         learner.update(sample())
     sec, cpu = (time.perf_counter() - t) / steps, (time.process_time() - c) / steps
     return {"sec": sec, "cpu": cpu, "flops": flops, "matmul": mm, "matmul_cpu": mm_cpu, "source": source,
-            "params": sum(p.numel() for p in learner.module.parameters())}
+            "params": sum(p.numel() for p in learner.module.parameters()),
+            "floor": kernel_floor(learner.update, sample())}
 
 
 # ---------------------------------------------------------------------------- the driver
@@ -159,16 +220,34 @@ def table(args, trees: dict) -> None:
                       f"| {B / r['sec']:.0f} | {flops / 1e9:.2f} | {achieved:.1f} | {r['matmul']:.1f} "
                       f"| {achieved / r['matmul']:.2f} | {1e3 * r['cpu']:.1f} "
                       f"| {flops / r['cpu'] / 1e9 / r['matmul_cpu']:.2f} |", flush=True)
-            if "baseline" in trees:
-                old, new = best[("baseline", preset, threads)], best[("current", preset, threads)]
-                print(f"|  | {preset}, {threads} thread(s): current / baseline samples/s = "
-                      f"{old['sec'] / new['sec']:.2f}, "
-                      f"in CPU time {old['cpu'] / new['cpu']:.2f} (goal >= 2) |||||||||||||", flush=True)
             r = best[("current", preset, threads)]
+            if "baseline" in trees:
+                old = best[("baseline", preset, threads)]
+                print(f"|  | {preset}, {threads} thread(s): current / baseline samples/s = "
+                      f"{old['sec'] / r['sec']:.2f}, "
+                      f"in CPU time {old['cpu'] / r['cpu']:.2f} (goal >= 2) |||||||||||||", flush=True)
             ratio, ratio_cpu = r["flops"] / r["sec"] / 1e9 / r["matmul"], r["flops"] / r["cpu"] / 1e9 / r["matmul_cpu"]
             if preset == "cpu":
                 print(f"|  | cpu, {threads} thread(s): FLOP rate / matmul rate = {ratio:.2f}, in CPU time "
                       f"{ratio_cpu:.2f} (goal >= 0.5) |||||||||||||", flush=True)
+            print(_floor_line(preset, threads, r, best.get(("baseline", preset, threads))), flush=True)
+
+
+def _floor_line(preset: str, threads: int, r: dict, baseline: dict = None) -> str:
+    """What the kernel floor (kernel_floor) of the current tree allows, against the goals."""
+    f = r["floor"]
+    floor = sum(f[kind] for kind in KERNELS)
+    best_ratio = r["flops"] / floor / 1e9 / r["matmul"]
+    goal = r["flops"] / 1e9 / (0.5 * r["matmul"])  # the step time at half the matmul rate
+    parts = ", ".join(f"{f[kind + '_calls']} {kind} {1e3 * f[kind]:.1f}" for kind in KERNELS)
+    gemm_rate = f["gemm_flops"] / f["gemm"] / 1e9
+    text = (f"|  | {preset}, {threads} thread(s), floor: the step's kernels alone (calls, kind, ms: {parts}) take "
+            f"{1e3 * floor:.1f} ms, so FLOP rate / matmul rate <= {best_ratio:.2f} "
+            f"(0.5 needs <= {1e3 * goal:.1f} ms/step); its GEMMs alone run at {gemm_rate:.0f} GFLOP/s "
+            f"({gemm_rate / r['matmul']:.2f} of the matmul rate)")
+    if baseline is not None:
+        text += f"; 2x the baseline needs <= {0.5e3 * baseline['sec']:.1f} ms/step"
+    return text + " |||||||||||||"
 
 
 def layout(args, tree: Path) -> None:
