@@ -450,6 +450,7 @@ SWEEPS: Dict[str, Sweep] = {
     "DroneCircle": Sweep(_LIMITS, 400_000, 40_000, pid=FSRL_PID),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
+    "BallReach": Sweep(_LIMITS, 300_000, 30_000, pid=FSRL_PID),
 }
 
 
