@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -233,7 +234,7 @@ def table(args, trees: dict) -> None:
             print(_floor_line(preset, threads, r, best.get(("baseline", preset, threads))), flush=True)
 
 
-def _floor_line(preset: str, threads: int, r: dict, baseline: dict = None) -> str:
+def _floor_line(preset: str, threads: int, r: dict, baseline: Optional[dict] = None) -> str:
     """What the kernel floor (kernel_floor) of the current tree allows, against the goals."""
     f = r["floor"]
     floor = sum(f[kind] for kind in KERNELS)
