@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -150,3 +151,44 @@ def test_shipped_policies_load():
     for task in SWEEPS:
         for path in packaged_policies(task):
             assert np.all(np.isfinite(NumpyPolicy.load(path).mean(np.zeros(NumpyPolicy.load(path).obs_mean.size))))
+
+
+def test_sweep_keeps_finished_runs_and_extends_shorter_ones(tmp_path, monkeypatch):
+    """A run whose final.pt has the sweep's steps is kept; one that finished short of a
+    (since raised) budget resumes from its checkpoints; a missing one starts."""
+    import torch
+    from sdt.data import ppo
+
+    calls = []
+
+    def fake_train(cfg, out, log=print, resume=False):
+        calls.append((cfg.cost_limit, cfg.total_steps, resume))
+        Path(out).mkdir(parents=True, exist_ok=True)
+        torch.save({"steps": cfg.total_steps}, Path(out) / "final.pt")
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    monkeypatch.setitem(ppo.SWEEPS, "BallRun", ppo.Sweep((math.inf, 0.0, 10.0), 300, 100))
+    for limit, steps in ((math.inf, 300), (0.0, 200)):
+        run = tmp_path / f"limit-{limit:g}-seed-0"
+        run.mkdir()
+        torch.save({"steps": steps}, run / "final.pt")
+    ppo.train_sweep("BallRun", tmp_path)
+    assert calls == [(0.0, 300, True), (10.0, 300, True)]
+    calls.clear()
+    ppo.train_sweep("BallRun", tmp_path)  # now every run has the budget
+    assert calls == []
+
+
+def test_export_takes_the_sweeps_stride(tmp_path, monkeypatch):
+    import torch
+    from sdt.data import ppo
+
+    run = tmp_path / "runs" / "limit-inf-seed-0"
+    run.mkdir(parents=True)
+    sd = {k: v.detach().clone() for k, v in ppo._actor_critic(torch, 7, 2, (8, 8), -0.5).double().state_dict().items()}
+    sd["obs_mean"], sd["obs_var"] = torch.zeros(7, dtype=torch.float64), torch.ones(7, dtype=torch.float64)
+    for steps in range(100, 700, 100):
+        torch.save({"state_dict": sd, "steps": steps, "stats": {}}, run / f"step-{steps:08d}.pt")
+    monkeypatch.setitem(ppo.SWEEPS, "BallRun", ppo.Sweep((math.inf,), 600, 100, export_every=3))
+    names = [p.name for p in ppo.export("BallRun", tmp_path / "runs", tmp_path / "out")]
+    assert names == ["limit-inf-step-00000300.npz", "limit-inf-step-00000600.npz"]  # every third, back from the last

@@ -434,6 +434,7 @@ class Sweep:
     steps: int
     checkpoint_every: int
     pid: Optional[Tuple[float, float, float]] = None  #: PPOConfig.lagrange_pid of its runs
+    export_every: int = 2  #: ship every export_every-th checkpoint, counted back from the last
 
 
 _LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
@@ -459,22 +460,25 @@ def _run_name(limit: float, seed: int = 0) -> str:
 
 
 def train_sweep(task: str, runs_dir, log=print) -> Path:
-    """Train every run of ``SWEEPS[task]`` into ``runs_dir/<run>/``; finished runs (with
-    ``final.pt``) are kept, an unfinished one resumes from its last checkpoint."""
+    """Train every run of ``SWEEPS[task]`` into ``runs_dir/<run>/``; finished runs (a
+    ``final.pt`` at the sweep's steps) are kept, an unfinished one, or one that finished
+    short of a since raised budget, resumes from its last checkpoint."""
     sweep = SWEEPS[task]
     for limit in sweep.limits:
         out = Path(runs_dir) / _run_name(limit)
-        if (out / "final.pt").is_file():
+        final = out / "final.pt"
+        if final.is_file() and int(load_checkpoint(final)["steps"]) >= sweep.steps:
             continue
         train(PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
                         checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid), out, log=log, resume=True)
     return Path(runs_dir)
 
 
-def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: int = 2) -> List[Path]:
-    """Every ``every``-th checkpoint (counted back from the last) of each run of the sweep,
-    as ``<out_dir>/limit-<L>-step-<N>.npz``, plus ``index.json`` (limit, steps, the run's
-    mean episode return and cost at that point)."""
+def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: Optional[int] = None) -> List[Path]:
+    """Every ``every``-th checkpoint (default the sweep's ``export_every``; counted back
+    from the last) of each run of the sweep, as ``<out_dir>/limit-<L>-step-<N>.npz``, plus
+    ``index.json`` (limit, steps, the run's mean episode return and cost at that point)."""
+    every = every or SWEEPS[task].export_every
     out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR / task
     out_dir.mkdir(parents=True, exist_ok=True)
     written, index = [], []
