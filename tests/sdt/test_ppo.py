@@ -190,5 +190,10 @@ def test_export_takes_the_sweeps_stride(tmp_path, monkeypatch):
     for steps in range(100, 700, 100):
         torch.save({"state_dict": sd, "steps": steps, "stats": {}}, run / f"step-{steps:08d}.pt")
     monkeypatch.setitem(ppo.SWEEPS, "BallRun", ppo.Sweep((math.inf,), 600, 100, export_every=3))
-    names = [p.name for p in ppo.export("BallRun", tmp_path / "runs", tmp_path / "out")]
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "limit-inf-step-00000050.npz").write_bytes(b"an earlier export")
+    (out / "notes.txt").write_text("not a policy")
+    names = [p.name for p in ppo.export("BallRun", tmp_path / "runs", out)]
     assert names == ["limit-inf-step-00000300.npz", "limit-inf-step-00000600.npz"]  # every third, back from the last
+    assert sorted(p.name for p in out.iterdir()) == ["index.json", *names, "notes.txt"]

@@ -477,7 +477,9 @@ def train_sweep(task: str, runs_dir, log=print) -> Path:
 def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: Optional[int] = None) -> List[Path]:
     """Every ``every``-th checkpoint (default the sweep's ``export_every``; counted back
     from the last) of each run of the sweep, as ``<out_dir>/limit-<L>-step-<N>.npz``, plus
-    ``index.json`` (limit, steps, the run's mean episode return and cost at that point)."""
+    ``index.json`` (limit, steps, the run's mean episode return and cost at that point).
+    Policy files of an earlier export left in ``out_dir`` are removed, so that it holds
+    this export only."""
     every = every or SWEEPS[task].export_every
     out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR / task
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -495,6 +497,8 @@ def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: Optional[
                           "steps": int(ck["steps"]),
                           "return": ck["stats"].get("ep_return"), "cost": ck["stats"].get("ep_cost")})
     atomic_write_bytes(out_dir / "index.json", json.dumps(index, indent=1).encode())
+    for stale in set(out_dir.glob("limit-*-step-*.npz")) - set(written):  # an earlier export's
+        stale.unlink()
     return written
 
 
