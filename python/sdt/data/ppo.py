@@ -448,7 +448,7 @@ SWEEPS: Dict[str, Sweep] = {
     "BallCircle": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 500_000, 50_000),
     "BallRun": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 300_000, 30_000),
     "CarCircle": Sweep(_LIMITS, 400_000, 40_000),
-    "DroneCircle": Sweep(_LIMITS, 400_000, 40_000, pid=FSRL_PID),
+    "DroneCircle": Sweep(_LIMITS, 1_200_000, 40_000, pid=FSRL_PID, export_every=6),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
     "BallReach": Sweep(_LIMITS, 300_000, 30_000, pid=FSRL_PID),
