@@ -197,3 +197,36 @@ def test_export_takes_the_sweeps_stride(tmp_path, monkeypatch):
     names = [p.name for p in ppo.export("BallRun", tmp_path / "runs", out)]
     assert names == ["limit-inf-step-00000300.npz", "limit-inf-step-00000600.npz"]  # every third, back from the last
     assert sorted(p.name for p in out.iterdir()) == ["index.json", *names, "notes.txt"]
+
+
+def test_a_run_resumes_only_with_its_own_settings(tmp_path):
+    pytest.importorskip("bullet_safety_gym")
+    cfg = PPOConfig(task="BallRun", cost_limit=10.0, total_steps=300, steps_per_epoch=300, checkpoint_every=300,
+                    minibatch=100, update_epochs=1, seed=3)
+    train(cfg, tmp_path, log=lambda *_: None)
+    for change in ({"cost_limit": 20.0}, {"seed": 4}, {"lagrange_pid": FSRL_PID}):
+        with pytest.raises(ValueError, match=f"{next(iter(change))}=.* there"):
+            train(PPOConfig(**{**cfg.__dict__, **change, "total_steps": 600}), tmp_path, resume=True)
+    assert load_checkpoint(tmp_path / "final.pt")["steps"] == 300  # a refused resume trains nothing
+    # a raised budget (and other bookkeeping) is the same run, continued
+    more = PPOConfig(**{**cfg.__dict__, "total_steps": 600, "checkpoint_every": 600, "torch_threads": 2})
+    assert [h.steps for h in train(more, tmp_path, log=lambda *_: None, resume=True)] == [300, 600]
+
+
+def test_the_single_run_command_resumes(tmp_path, capsys):
+    pytest.importorskip("bullet_safety_gym")
+    from sdt.data.ppo import main
+
+    args = ["BallRun", "--cost-limit", "10", "--seed", "2", "--out", str(tmp_path)]
+    main([*args, "--steps", "4000", "--checkpoint-every", "4000"])
+    written = (tmp_path / "step-00004000.pt").stat().st_mtime_ns
+    main([*args, "--steps", "4000"])  # finished: nothing to do
+    assert "already trained to 4000 steps" in capsys.readouterr().out
+    main([*args, "--steps", "8000", "--checkpoint-every", "4000"])
+    assert "resumed from step-00004000.pt" in capsys.readouterr().out
+    assert (tmp_path / "step-00004000.pt").stat().st_mtime_ns == written  # not trained again
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["steps"] for r in rows] == [4000, 8000]
+    with pytest.raises(SystemExit):
+        main(["BallRun", "--cost-limit", "20", "--seed", "2", "--out", str(tmp_path), "--steps", "12000"])
+    assert "cost_limit=10.0 there, 20.0 here" in capsys.readouterr().err

@@ -259,6 +259,25 @@ def _latest_checkpoint(out_dir: Path) -> Optional[Path]:
     return None
 
 
+#: What a resumed run may change: its budget and bookkeeping, not what it learns.
+_RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "torch_threads")
+
+
+def _check_same_run(config_path: Path, cfg: PPOConfig) -> None:
+    """Refuse to resume a run trained with other hyperparameters (a second cost limit
+    pointed at the same folder would otherwise continue the first one's policy)."""
+    if not config_path.is_file():
+        return
+    before = json.loads(config_path.read_text())
+    now = json.loads(json.dumps(asdict(cfg), default=str))
+    changed = [f"{k}={before.get(k)!r} there, {now[k]!r} here" for k in now
+               if k not in _RESUMABLE_CHANGES and before.get(k) != now[k]]
+    if changed:
+        msg = (f"{config_path.parent} holds a run with other settings ({'; '.join(changed)}); "
+               "resume it with its own settings or train into another folder")
+        raise ValueError(msg)
+
+
 def _rewrite_log(path: Path, history: List[EpochStats]) -> None:
     """The log as of the resumed checkpoint: later rows belong to the lost part of the run."""
     atomic_write_bytes(path, "".join(json.dumps(asdict(h)) + "\n" for h in history).encode())
@@ -279,6 +298,9 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     task = get_task(cfg.task)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    resumed = _latest_checkpoint(out_dir) if resume else None
+    if resumed is not None:
+        _check_same_run(out_dir / "config.json", cfg)
     atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
     env = make_env(task.name, seed=cfg.seed)
     ac = _actor_critic(torch, task.obs_dim, task.act_dim, cfg.hidden, cfg.init_log_std).double()
@@ -291,7 +313,6 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     rng = np.random.default_rng(cfg.seed)
     history: List[EpochStats] = []
     steps = 0
-    resumed = _latest_checkpoint(out_dir) if resume else None
     if resumed is not None:
         ck = load_checkpoint(resumed)
         ac.load_state_dict(ck["state_dict"])
@@ -543,7 +564,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         for path in export(name, runs, a.out):
             print(path)
         return
-    p = argparse.ArgumentParser(prog="python -m sdt.ppo", description="Train a PPO-Lagrangian behaviour policy.")
+    p = argparse.ArgumentParser(prog="python -m sdt.data.ppo",
+                                description="Train a PPO-Lagrangian behaviour policy. A run folder that holds "
+                                            "checkpoints of the same settings is resumed (to a raised --steps too).")
     p.add_argument("task")
     p.add_argument("--cost-limit", type=float, default=math.inf, help="episode cost limit (inf: plain PPO)")
     p.add_argument("--steps", type=int, default=200_000)
@@ -568,7 +591,15 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
     cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
                     checkpoint_every=args.checkpoint_every, lagrange_pid=pid)
-    train(cfg, out)
+    final = Path(out) / "final.pt"
+    if final.is_file() and int(load_checkpoint(final)["steps"]) >= cfg.total_steps:
+        print(f"{out}: already trained to {int(load_checkpoint(final)['steps'])} steps")
+        return
+    try:
+        _check_same_run(Path(out) / "config.json", cfg)
+    except ValueError as e:
+        p.error(str(e))
+    train(cfg, out, resume=True)
 
 
 if __name__ == "__main__":
