@@ -227,6 +227,7 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
     assert (tmp_path / "step-00004000.pt").stat().st_mtime_ns == written  # not trained again
     rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["steps"] for r in rows] == [4000, 8000]
-    with pytest.raises(SystemExit):
-        main(["BallRun", "--cost-limit", "20", "--seed", "2", "--out", str(tmp_path), "--steps", "12000"])
-    assert "cost_limit=10.0 there, 20.0 here" in capsys.readouterr().err
+    for steps in ("8000", "12000"):  # finished or not, another limit's run is refused
+        with pytest.raises(SystemExit):
+            main(["BallRun", "--cost-limit", "20", "--seed", "2", "--out", str(tmp_path), "--steps", steps])
+        assert "cost_limit=10.0 there, 20.0 here" in capsys.readouterr().err

@@ -591,14 +591,15 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
     cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
                     checkpoint_every=args.checkpoint_every, lagrange_pid=pid)
-    final = Path(out) / "final.pt"
-    if final.is_file() and int(load_checkpoint(final)["steps"]) >= cfg.total_steps:
-        print(f"{out}: already trained to {int(load_checkpoint(final)['steps'])} steps")
-        return
     try:
         _check_same_run(Path(out) / "config.json", cfg)
     except ValueError as e:
         p.error(str(e))
+    final = Path(out) / "final.pt"
+    done = int(load_checkpoint(final)["steps"]) if final.is_file() else 0
+    if done >= cfg.total_steps:
+        print(f"{out}: already trained to {done} steps")
+        return
     train(cfg, out, resume=True)
 
 
