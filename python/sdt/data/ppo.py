@@ -278,6 +278,13 @@ def _check_same_run(config_path: Path, cfg: PPOConfig) -> None:
         raise ValueError(msg)
 
 
+def _trained_steps(out_dir: Path) -> int:
+    """The steps of a run's ``final.pt`` (0 if it has none): a run is finished for any
+    budget up to it."""
+    final = Path(out_dir) / "final.pt"
+    return int(load_checkpoint(final)["steps"]) if final.is_file() else 0
+
+
 def _rewrite_log(path: Path, history: List[EpochStats]) -> None:
     """The log as of the resumed checkpoint: later rows belong to the lost part of the run."""
     atomic_write_bytes(path, "".join(json.dumps(asdict(h)) + "\n" for h in history).encode())
@@ -487,8 +494,7 @@ def train_sweep(task: str, runs_dir, log=print) -> Path:
     sweep = SWEEPS[task]
     for limit in sweep.limits:
         out = Path(runs_dir) / _run_name(limit)
-        final = out / "final.pt"
-        if final.is_file() and int(load_checkpoint(final)["steps"]) >= sweep.steps:
+        if _trained_steps(out) >= sweep.steps:
             continue
         train(PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
                         checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid), out, log=log, resume=True)
@@ -595,8 +601,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         _check_same_run(Path(out) / "config.json", cfg)
     except ValueError as e:
         p.error(str(e))
-    final = Path(out) / "final.pt"
-    done = int(load_checkpoint(final)["steps"]) if final.is_file() else 0
+    done = _trained_steps(out)
     if done >= cfg.total_steps:
         print(f"{out}: already trained to {done} steps")
         return
