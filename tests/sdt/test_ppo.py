@@ -231,3 +231,81 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["BallRun", "--cost-limit", "20", "--seed", "2", "--out", str(tmp_path), "--steps", steps])
         assert "cost_limit=10.0 there, 20.0 here" in capsys.readouterr().err
+
+
+def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):
+    """branch() starts a constrained run from an unconstrained run's checkpoint: the same
+    weights, optimizer, statistics and steps, a fresh multiplier, and train() continues it."""
+    pytest.importorskip("bullet_safety_gym")
+    import torch
+    from sdt.data.ppo import branch
+
+    src = PPOConfig(task="BallRun", total_steps=300, steps_per_epoch=300, checkpoint_every=300, minibatch=100,
+                    update_epochs=1, seed=3, lagrange_pid=FSRL_PID)
+    train(src, tmp_path / "inf", log=lambda *_: None)
+    source = load_checkpoint(tmp_path / "inf" / "step-00000300.pt")
+    source["train_state"]["lagrange"] = 7.0  # what branching must not carry over
+    torch.save(source, tmp_path / "inf" / "step-00000300.pt")
+    cfg = PPOConfig(**{**src.__dict__, "cost_limit": 0.0, "total_steps": 600})
+    first = load_checkpoint(branch(tmp_path / "inf" / "step-00000300.pt", cfg, tmp_path / "zero"))
+    assert first["steps"] == 300 and first["config"]["cost_limit"] == 0.0
+    assert first["train_state"]["lagrange"] == 0.0 and first["train_state"]["lagrange_pid_state"] == [0.0, 0.0]
+    for k, v in source["state_dict"].items():
+        assert torch.equal(first["state_dict"][k], v), k
+    said = []
+    hist = train(cfg, tmp_path / "zero", log=said.append, resume=True)
+    assert said[0] == "BallRun limit=0: resumed from step-00000300.pt"
+    assert [h.steps for h in hist] == [300, 600] and load_checkpoint(tmp_path / "zero" / "final.pt")["steps"] == 600
+    torch.save({"state_dict": {}, "steps": 1}, tmp_path / "policy-only.pt")
+    with pytest.raises(ValueError, match="no training state"):
+        branch(tmp_path / "policy-only.pt", cfg, tmp_path / "other")
+
+
+def test_a_branching_sweep_starts_its_constrained_runs_from_the_unconstrained_one(tmp_path, monkeypatch):
+    import torch
+    from sdt.data import ppo
+
+    calls = []
+
+    def fake_train(cfg, out, log=print, resume=False):
+        calls.append((cfg.cost_limit, sorted(p.name for p in Path(out).glob("step-*.pt"))))
+        Path(out).mkdir(parents=True, exist_ok=True)
+        for steps in range(100, cfg.total_steps + 1, 100):
+            torch.save({"steps": steps, "train_state": {"lagrange": 0.0}}, Path(out) / f"step-{steps:08d}.pt")
+        torch.save({"steps": cfg.total_steps}, Path(out) / "final.pt")
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    monkeypatch.setitem(ppo.SWEEPS, "BallRun", ppo.Sweep((0.0, math.inf, 10.0), 300, 100, branch=200))
+    with pytest.raises(FileNotFoundError, match="limit-inf-seed-0.step-00000200.pt is missing"):
+        ppo.train_sweep_run("BallRun", 10.0, tmp_path)
+    ppo.train_sweep("BallRun", tmp_path)
+    # the unconstrained run first, from scratch; each constrained one from its step 200
+    assert calls == [(math.inf, []), (0.0, ["step-00000200.pt"]), (10.0, ["step-00000200.pt"])]
+    assert load_checkpoint(tmp_path / "limit-10-seed-0" / "step-00000300.pt")["steps"] == 300
+    calls.clear()
+    ppo.train_sweep("BallRun", tmp_path)
+    assert calls == []
+    # a branched run ships only its own checkpoints, after the branch
+    sd = {k: v.detach().clone() for k, v in ppo._actor_critic(torch, 7, 2, (8, 8), -0.5).double().state_dict().items()}
+    sd["obs_mean"], sd["obs_var"] = torch.zeros(7, dtype=torch.float64), torch.ones(7, dtype=torch.float64)
+    for run in ("limit-inf-seed-0", "limit-0-seed-0", "limit-10-seed-0"):
+        for steps in (100, 200, 300):
+            torch.save({"state_dict": sd, "steps": steps, "stats": {}}, tmp_path / run / f"step-{steps:08d}.pt")
+    names = [p.name for p in ppo.export("BallRun", tmp_path, tmp_path / "out", every=1)]
+    assert names == ["limit-0-step-00000300.npz", "limit-inf-step-00000100.npz", "limit-inf-step-00000200.npz",
+                     "limit-inf-step-00000300.npz", "limit-10-step-00000300.npz"]
+
+
+def test_the_sweep_command_trains_one_limit_or_refuses(tmp_path, monkeypatch, capsys):
+    from sdt.data import ppo
+
+    trained = []
+    monkeypatch.setattr(ppo, "train_sweep_run", lambda task, limit, runs: trained.append((task, limit)) or runs)
+    ppo.main(["sweep", "ballrun", "--limit", "10", "--runs", str(tmp_path)])
+    assert trained == [("BallRun", 10.0)]
+    for args, said in ((["BallRun", "--limit", "3"], "BallRun's sweep has no limit 3"),
+                       (["DroneReach"], "DroneReach has no sweep")):
+        with pytest.raises(SystemExit):
+            ppo.main(["sweep", *args, "--runs", str(tmp_path)])
+        assert said in capsys.readouterr().err
+    assert trained == [("BallRun", 10.0)]

@@ -29,9 +29,12 @@ Checkpoints are ``torch.save`` of a dict of tensors and plain values
 the cost limits of a sweep and its budget; :func:`export` keeps every other checkpoint
 of each run as a small ``.npz`` (the policy network, float32, and its observation
 statistics; read with ``allow_pickle=False``) under ``sdt/data/policies/<Task>/``, where
-:func:`packaged_policies` finds them, so that collection needs no RL training:
+:func:`packaged_policies` finds them, so that collection needs no RL training.  A sweep
+with ``branch`` starts its constrained runs from the unconstrained run's checkpoint at that
+step (:func:`branch`), for tasks where a constrained run from scratch never learns the task:
 
     python -m sdt.data.ppo sweep BallCircle      # train the sweep (resumable per run) and export it
+    python -m sdt.data.ppo sweep CarReach --limit 10   # one run of it (runs can train side by side)
     python -m sdt.data.ppo BallRun --cost-limit 10 --steps 300000 --out DIR   # one run
 """
 
@@ -463,6 +466,9 @@ class Sweep:
     checkpoint_every: int
     pid: Optional[Tuple[float, float, float]] = None  #: PPOConfig.lagrange_pid of its runs
     export_every: int = 2  #: ship every export_every-th checkpoint, counted back from the last
+    #: the constrained runs branch off the unconstrained one at this step (:func:`branch`)
+    #: instead of starting from scratch; None: every run starts from scratch
+    branch: Optional[int] = None
 
 
 _LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
@@ -480,6 +486,9 @@ SWEEPS: Dict[str, Sweep] = {
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
     "BallReach": Sweep(_LIMITS, 300_000, 30_000, pid=FSRL_PID),
+    # From scratch, CarReach's limit-10 run never learned to reach (docs/data.md section 9),
+    # so its constrained runs start from the unconstrained run once that one reaches.
+    "CarReach": Sweep(_LIMITS, 400_000, 40_000, pid=FSRL_PID, branch=200_000),
 }
 
 
@@ -487,17 +496,57 @@ def _run_name(limit: float, seed: int = 0) -> str:
     return f"limit-{limit:g}-seed-{seed}"
 
 
-def train_sweep(task: str, runs_dir, log=print) -> Path:
-    """Train every run of ``SWEEPS[task]`` into ``runs_dir/<run>/``; finished runs (a
-    ``final.pt`` at the sweep's steps) are kept, an unfinished one, or one that finished
-    short of a since raised budget, resumes from its last checkpoint."""
+def _checkpoint_steps(path: Path) -> int:
+    return int(path.stem.split("-")[1])  # step-00040000.pt
+
+
+def branch(source, cfg: PPOConfig, out_dir) -> Path:
+    """Start run ``cfg`` in ``out_dir`` from another run's checkpoint ``source``: its
+    weights, optimizers, observation statistics, RNG state, history and step count, with
+    ``cfg``'s fresh multiplier.  ``train(cfg, out_dir, resume=True)`` then continues it
+    under ``cfg``'s cost limit.  Returns the new run's first checkpoint."""
+    source, out_dir = Path(source), Path(out_dir)
+    ck = load_checkpoint(source)
+    if "train_state" not in ck:
+        msg = f"{source} holds no training state to branch from"
+        raise ValueError(msg)
+    state = {**ck["train_state"], "lagrange": cfg.lagrange_init, "lagrange_pid_state": [0.0, 0.0]}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
+    first = out_dir / source.name
+    atomic_torch_save({**ck, "config": asdict(cfg), "train_state": state, "branched_from": str(source)}, first)
+    return first
+
+
+def _sweep_config(task: str, limit: float) -> PPOConfig:
     sweep = SWEEPS[task]
-    for limit in sweep.limits:
-        out = Path(runs_dir) / _run_name(limit)
-        if _trained_steps(out) >= sweep.steps:
-            continue
-        train(PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
-                        checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid), out, log=log, resume=True)
+    return PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
+                     checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid)
+
+
+def train_sweep_run(task: str, limit: float, runs_dir, log=print) -> Path:
+    """Train one run of ``SWEEPS[task]`` into ``runs_dir/<run>/`` (kept if finished at the
+    sweep's steps, else resumed; a branching sweep's constrained run first branches off
+    the unconstrained run, which must have reached the branch step)."""
+    sweep, cfg = SWEEPS[task], _sweep_config(task, limit)
+    out = Path(runs_dir) / _run_name(limit)
+    if _trained_steps(out) >= sweep.steps:
+        return out
+    if sweep.branch is not None and math.isfinite(limit) and (not out.is_dir() or _latest_checkpoint(out) is None):
+        source = Path(runs_dir) / _run_name(math.inf) / f"step-{sweep.branch:08d}.pt"
+        if not source.is_file():
+            msg = f"{source} is missing: train the unconstrained run to {sweep.branch} steps first"
+            raise FileNotFoundError(msg)
+        branch(source, cfg, out)
+    train(cfg, out, log=log, resume=True)
+    return out
+
+
+def train_sweep(task: str, runs_dir, log=print) -> Path:
+    """Train every run of ``SWEEPS[task]`` (:func:`train_sweep_run`), the unconstrained
+    one first."""
+    for limit in sorted(SWEEPS[task].limits, key=math.isfinite):
+        train_sweep_run(task, limit, runs_dir, log=log)
     return Path(runs_dir)
 
 
@@ -507,12 +556,15 @@ def export(task: str, runs_dir, out_dir: Optional[Path] = None, every: Optional[
     ``index.json`` (limit, steps, the run's mean episode return and cost at that point).
     Policy files of an earlier export left in ``out_dir`` are removed, so that it holds
     this export only."""
-    every = every or SWEEPS[task].export_every
+    sweep = SWEEPS[task]
+    every = every or sweep.export_every
     out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR / task
     out_dir.mkdir(parents=True, exist_ok=True)
     written, index = [], []
-    for limit in SWEEPS[task].limits:
-        steps = sorted(Path(runs_dir, _run_name(limit)).glob("step-*.pt"))[::-1][::every][::-1]
+    for limit in sweep.limits:
+        first = sweep.branch if sweep.branch is not None and math.isfinite(limit) else 0
+        own = [p for p in sorted(Path(runs_dir, _run_name(limit)).glob("step-*.pt")) if _checkpoint_steps(p) > first]
+        steps = own[::-1][::every][::-1]
         for ck_path in steps:
             ck = load_checkpoint(ck_path)
             sd = {k: v.numpy().astype(np.float32) for k, v in ck["state_dict"].items()
@@ -560,12 +612,22 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         sp.add_argument("task")
         sp.add_argument("--runs", default=None, help="run dirs (default <data_dir>/ppo-runs/<Task>)")
         sp.add_argument("--out", default=None, help="export folder (default sdt/data/policies/<Task>)")
+        sp.add_argument("--limit", type=float, default=None,
+                        help="train only this cost limit's run and export nothing (runs are independent, "
+                             "so several can train side by side)")
         a = sp.parse_args(args_in[1:])
         from .dataset import data_dir
         from .tasks import get_task
 
         name = get_task(a.task).name
         runs = Path(a.runs) if a.runs else data_dir() / "ppo-runs" / name
+        if name not in SWEEPS:
+            sp.error(f"{name} has no sweep (SWEEPS: {', '.join(SWEEPS)})")
+        if a.limit is not None:
+            if a.limit not in SWEEPS[name].limits:
+                sp.error(f"{name}'s sweep has no limit {a.limit:g}")
+            print(train_sweep_run(name, a.limit, runs))
+            return
         train_sweep(name, runs)
         for path in export(name, runs, a.out):
             print(path)
