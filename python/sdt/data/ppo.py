@@ -532,7 +532,7 @@ def train_sweep_run(task: str, limit: float, runs_dir, log=print) -> Path:
     out = Path(runs_dir) / _run_name(limit)
     if _trained_steps(out) >= sweep.steps:
         return out
-    if sweep.branch is not None and math.isfinite(limit) and (not out.is_dir() or _latest_checkpoint(out) is None):
+    if sweep.branch is not None and math.isfinite(limit) and _latest_checkpoint(out) is None:
         source = Path(runs_dir) / _run_name(math.inf) / f"step-{sweep.branch:08d}.pt"
         if not source.is_file():
             msg = f"{source} is missing: train the unconstrained run to {sweep.branch} steps first"
