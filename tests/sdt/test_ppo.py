@@ -252,6 +252,8 @@ def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):
     assert first["train_state"]["lagrange"] == 0.0 and first["train_state"]["lagrange_pid_state"] == [0.0, 0.0]
     for k, v in source["state_dict"].items():
         assert torch.equal(first["state_dict"][k], v), k
+    with pytest.raises(ValueError, match="cost_limit=0.0 there, 5.0 here"):  # the branch is cfg's run
+        train(PPOConfig(**{**cfg.__dict__, "cost_limit": 5.0}), tmp_path / "zero", resume=True)
     said = []
     hist = train(cfg, tmp_path / "zero", log=said.append, resume=True)
     assert said[0] == "BallRun limit=0: resumed from step-00000300.pt"

@@ -281,6 +281,11 @@ def _check_same_run(config_path: Path, cfg: PPOConfig) -> None:
         raise ValueError(msg)
 
 
+def _write_config(out_dir: Path, cfg: PPOConfig) -> None:
+    """``out_dir/config.json``: the settings a resume is checked against (:func:`_check_same_run`)."""
+    atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
+
+
 def _trained_steps(out_dir: Path) -> int:
     """The steps of a run's ``final.pt`` (0 if it has none): a run is finished for any
     budget up to it."""
@@ -311,7 +316,7 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     resumed = _latest_checkpoint(out_dir) if resume else None
     if resumed is not None:
         _check_same_run(out_dir / "config.json", cfg)
-    atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
+    _write_config(out_dir, cfg)
     env = make_env(task.name, seed=cfg.seed)
     ac = _actor_critic(torch, task.obs_dim, task.act_dim, cfg.hidden, cfg.init_log_std).double()
     pi_params = list(ac.pi.parameters()) + [ac.log_std]
@@ -512,7 +517,7 @@ def branch(source, cfg: PPOConfig, out_dir) -> Path:
         raise ValueError(msg)
     state = {**ck["train_state"], "lagrange": cfg.lagrange_init, "lagrange_pid_state": [0.0, 0.0]}
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / "config.json", json.dumps(asdict(cfg), indent=1, default=str).encode())
+    _write_config(out_dir, cfg)
     first = out_dir / source.name
     atomic_torch_save({**ck, "config": asdict(cfg), "train_state": state, "branched_from": str(source)}, first)
     return first
