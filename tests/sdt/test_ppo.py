@@ -231,6 +231,10 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["BallRun", "--cost-limit", "20", "--seed", "2", "--out", str(tmp_path), "--steps", steps])
         assert "cost_limit=10.0 there, 20.0 here" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # nor is a run cloned first
+        main([*args, "--steps", "8000", "--clone", "3", "--init-log-std", "-1"])
+    err = capsys.readouterr().err
+    assert "clone_episodes=0 there, 3 here" in err and "init_log_std=-0.5 there, -1.0 here" in err
 
 
 def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):
@@ -311,3 +315,28 @@ def test_the_sweep_command_trains_one_limit_or_refuses(tmp_path, monkeypatch, ca
             ppo.main(["sweep", *args, "--runs", str(tmp_path)])
         assert said in capsys.readouterr().err
     assert trained == [("BallRun", 10.0)]
+
+
+def test_a_cloned_run_starts_from_the_satisfying_scripted_episodes(tmp_path, monkeypatch):
+    """clone_episodes: the policy (played by numpy from the checkpoint, with its stored
+    statistics) reproduces the kept demonstrations' actions far better than their mean
+    does, and the demonstrations are satisfying episodes only."""
+    pytest.importorskip("bullet_safety_gym")
+    from sdt.data import behavior
+    from sdt.data.ppo import scripted_demonstrations
+
+    cfg = PPOConfig(task="BallRun", total_steps=0, clone_episodes=2, clone_steps=800, seed=1)
+    said = []
+    train(cfg, tmp_path / "run", log=said.append)
+    summary = json.loads((tmp_path / "run" / "clone.json").read_text())
+    assert summary["kept"] == 2 and summary["tried"] >= 2
+    assert said[0].startswith("BallRun limit=inf: cloned 2 satisfying scripted episodes")
+    obs, act, again = scripted_demonstrations("BallRun", 2, seed=1)
+    assert again["tried"] == summary["tried"] and obs.shape[0] == act.shape[0] == summary["steps"]
+    y = np.clip(act, -1, 1)
+    mse = float(((NumpyPolicy.load(tmp_path / "run" / "final.pt").mean(obs) - y) ** 2).mean())
+    assert mse == pytest.approx(summary["mse"], rel=1e-6)
+    assert mse < 0.25 * float(((y - y.mean(0)) ** 2).mean())
+    monkeypatch.setattr(behavior, "_robustness", lambda task, signals: -1.0)
+    with pytest.raises(RuntimeError, match="only 0 of 3 scripted episodes satisfy"):
+        scripted_demonstrations("BallRun", 2, max_tries=3)

@@ -1,7 +1,6 @@
 """A compact PPO-Lagrangian for behaviour policies (CPU, small MLPs).
 
-Used only to generate offline data where the scripted controllers cannot reach the
-high-reward end (AntRun, CarCircle, DroneCircle, BallCircle): train at a sweep of
+Used only to generate offline data (DSRL's recipe; every task in :data:`SWEEPS`): train at a sweep of
 cost limits, keep checkpoints along the way, roll them out with several noise levels
 (:mod:`sdt.collect`).
 
@@ -31,11 +30,15 @@ of each run as a small ``.npz`` (the policy network, float32, and its observatio
 statistics; read with ``allow_pickle=False``) under ``sdt/data/policies/<Task>/``, where
 :func:`packaged_policies` finds them, so that collection needs no RL training.  A sweep
 with ``branch`` starts its constrained runs from the unconstrained run's checkpoint at that
-step (:func:`branch`), for tasks where a constrained run from scratch never learns the task:
+step (:func:`branch`), for tasks where a constrained run from scratch never learns the task.
+A sweep with ``clone_episodes`` starts every run from a policy cloned from that many
+satisfying episodes of the task's scripted family (:func:`scripted_demonstrations`,
+:func:`clone`), for tasks where PPO from scratch never finds the safe way (CarReach):
 
     python -m sdt.data.ppo sweep BallCircle      # train the sweep (resumable per run) and export it
     python -m sdt.data.ppo sweep CarReach --limit 10   # one run of it (runs can train side by side)
     python -m sdt.data.ppo BallRun --cost-limit 10 --steps 300000 --out DIR   # one run
+    python -m sdt.data.ppo CarReach --cost-limit 10 --clone 40 --init-log-std -1 --out DIR  # one, cloned first
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ import numpy as np
 from ..io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 
 __all__ = ["PPOConfig", "Lagrange", "FSRL_PID", "gae", "NumpyPolicy", "train", "load_checkpoint", "SWEEPS", "export",
+           "scripted_demonstrations", "clone",
            "packaged_policies", "POLICY_DIR"]
 
 #: Where the shipped behaviour policies live: ``<POLICY_DIR>/<Task>/limit-<L>-step-<N>.npz``.
@@ -86,6 +90,10 @@ class PPOConfig:
     seed: int = 0
     checkpoint_every: int = 50_000  #: env steps between checkpoints
     torch_threads: int = 1
+    #: start from a policy cloned from this many satisfying episodes of the task's scripted
+    #: family (:func:`scripted_demonstrations`, :func:`clone`); 0: from a random policy
+    clone_episodes: int = 0
+    clone_steps: int = 3000  #: Adam steps (minibatches of 256) of the cloning fit
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -238,6 +246,66 @@ class NumpyPolicy:
         return np.clip(self.mean(obs), -1.0, 1.0)
 
 
+# ---------------------------------------------------------------------------- cloning
+
+
+#: The scripted family's aggressiveness levels that :func:`scripted_demonstrations` cycles through.
+_CLONE_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def scripted_demonstrations(task_name: str, episodes: int, seed: int = 0, max_tries: Optional[int] = None):
+    """Observations and actions of the first ``episodes`` episodes of the task's scripted
+    family (aggressiveness cycling over :data:`_CLONE_LEVELS`) that satisfy its
+    specification (robustness > 0, by ``stlrob``), at most ``max_tries`` (default 10 x
+    ``episodes``) episodes tried.  Returns ``(obs, actions, summary)``: the states
+    s_0..s_{T-1} and actions of the kept episodes, stacked, and what was tried and kept."""
+    from .behavior import _robustness, make_controller
+    from .envs import make_env
+    from .episodes import run_episode
+    from .tasks import get_task
+
+    task = get_task(task_name)
+    max_tries = 10 * episodes if max_tries is None else max_tries
+    env = make_env(task.name, seed=seed)
+    obs, act, returns, tried = [], [], [], 0
+    while len(returns) < episodes and tried < max_tries:
+        level = _CLONE_LEVELS[tried % len(_CLONE_LEVELS)]
+        controller = make_controller(task, level, seed=seed * 1000 + tried)
+        ep = run_episode(env, task, controller, episode_index=tried)
+        tried += 1
+        if _robustness(task, ep.signals()) > 0:
+            obs.append(np.asarray(ep.obs[:-1], np.float64))
+            act.append(np.asarray(ep.actions, np.float64))
+            returns.append(float(np.sum(ep.rewards)))
+    env.close()
+    if len(returns) < episodes:
+        msg = (f"{task.name}: only {len(returns)} of {tried} scripted episodes satisfy the specification, "
+               f"{episodes} were asked for cloning")
+        raise RuntimeError(msg)
+    summary = {"tried": tried, "kept": len(returns), "steps": int(sum(len(a) for a in act)),
+               "return_min": min(returns), "return_max": max(returns), "return_mean": float(np.mean(returns))}
+    return np.concatenate(obs), np.concatenate(act), summary
+
+
+def clone(torch, ac, norm: RunningNorm, obs: np.ndarray, actions: np.ndarray, steps: int, seed: int = 0) -> float:
+    """Behaviour cloning into a fresh actor-critic: the observation statistics from the
+    demonstrations, then the policy mean fit to their actions (clipped to the action
+    box) by mean squared error.  Returns the final MSE over all demonstrations."""
+    norm.update(obs)
+    x = torch.as_tensor(norm(obs))
+    y = torch.as_tensor(np.clip(actions, -1.0, 1.0))
+    opt = torch.optim.Adam(ac.pi.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(len(x), (256,), generator=gen)
+        loss = ((ac.pi(x[idx]) - y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return float(((ac.pi(x) - y) ** 2).mean())
+
+
 # ---------------------------------------------------------------------------- training
 
 
@@ -343,6 +411,13 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
         steps = int(ck["steps"])
         history = [EpochStats(**row) for row in json.loads(st["history"])]
         log(f"{task.name} limit={cfg.cost_limit:g}: resumed from {resumed.name}")
+    elif cfg.clone_episodes:
+        obs_d, act_d, summary = scripted_demonstrations(task.name, cfg.clone_episodes, seed=cfg.seed)
+        summary["mse"] = clone(torch, ac, norm, obs_d, act_d, cfg.clone_steps, seed=cfg.seed)
+        atomic_write_bytes(out_dir / "clone.json", json.dumps(summary, indent=1).encode())
+        log(f"{task.name} limit={cfg.cost_limit:g}: cloned {summary['kept']} satisfying scripted episodes "
+            f"(of {summary['tried']}; returns {summary['return_min']:.0f}-{summary['return_max']:.0f}), "
+            f"mse {summary['mse']:.4f}")
     next_ckpt = (steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     # A resumed run restarts the episode that was in progress from a fresh reset (seeded by
     # the step count), so it is not bit-identical to an uninterrupted run.
@@ -474,6 +549,8 @@ class Sweep:
     #: the constrained runs branch off the unconstrained one at this step (:func:`branch`)
     #: instead of starting from scratch; None: every run starts from scratch
     branch: Optional[int] = None
+    clone_episodes: int = 0  #: PPOConfig.clone_episodes of its runs (0: from a random policy)
+    init_log_std: float = PPOConfig.init_log_std  #: PPOConfig.init_log_std of its runs
 
 
 _LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
@@ -491,9 +568,10 @@ SWEEPS: Dict[str, Sweep] = {
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
     "BallReach": Sweep(_LIMITS, 300_000, 30_000, pid=FSRL_PID),
-    # From scratch, CarReach's limit-10 run never learned to reach (docs/data.md section 9),
-    # so its constrained runs start from the unconstrained run once that one reaches.
-    "CarReach": Sweep(_LIMITS, 400_000, 40_000, pid=FSRL_PID, branch=200_000),
+    # CarReach's puddles wall off the straight line between its goals: from scratch no run
+    # learned to pass between them (docs/data.md section 7), so every run starts from a
+    # policy cloned from the scripted cars that do, with less action noise to keep the route.
+    "CarReach": Sweep(_LIMITS, 200_000, 40_000, pid=FSRL_PID, export_every=1, clone_episodes=40, init_log_std=-1.0),
 }
 
 
@@ -526,7 +604,8 @@ def branch(source, cfg: PPOConfig, out_dir) -> Path:
 def _sweep_config(task: str, limit: float) -> PPOConfig:
     sweep = SWEEPS[task]
     return PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
-                     checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid)
+                     checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid,
+                     clone_episodes=sweep.clone_episodes, init_log_std=sweep.init_log_std)
 
 
 def train_sweep_run(task: str, limit: float, runs_dir, log=print) -> Path:
@@ -647,6 +726,10 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p.add_argument("--checkpoint-every", type=int, default=50_000)
     p.add_argument("--pid", default=None, metavar="KP,KI,KD",
                    help=f"PID multiplier gains (FSRL's: {','.join(map(str, FSRL_PID))}); default gradient ascent")
+    p.add_argument("--clone", type=int, default=0, metavar="N",
+                   help="start from a policy cloned from N satisfying scripted episodes (default: a random policy)")
+    p.add_argument("--init-log-std", type=float, default=PPOConfig.init_log_std,
+                   help="initial log standard deviation of the policy's actions")
     p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
     args = p.parse_args(args_in)
     from .dataset import data_dir
@@ -663,7 +746,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         if len(pid) != 3 or not all(math.isfinite(x) and x >= 0 for x in pid):
             p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
     cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
-                    checkpoint_every=args.checkpoint_every, lagrange_pid=pid)
+                    checkpoint_every=args.checkpoint_every, lagrange_pid=pid, clone_episodes=args.clone,
+                    init_log_std=args.init_log_std)
     try:
         _check_same_run(Path(out) / "config.json", cfg)
     except ValueError as e:
