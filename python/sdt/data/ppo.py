@@ -571,7 +571,9 @@ SWEEPS: Dict[str, Sweep] = {
     # CarReach's puddles wall off the straight line between its goals: from scratch no run
     # learned to pass between them (docs/data.md section 7), so every run starts from a
     # policy cloned from the scripted cars that do, with less action noise to keep the route.
-    "CarReach": Sweep(_LIMITS, 200_000, 40_000, pid=FSRL_PID, export_every=1, clone_episodes=40, init_log_std=-1.0),
+    # Limit 80 is left out to halve the last wave of runs (two train side by side).
+    "CarReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
+                      clone_episodes=40, init_log_std=-1.0),
 }
 
 
