@@ -235,6 +235,9 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
         main([*args, "--steps", "8000", "--clone", "3", "--init-log-std", "-1"])
     err = capsys.readouterr().err
     assert "clone_episodes=0 there, 3 here" in err and "init_log_std=-0.5 there, -1.0 here" in err
+    with pytest.raises(SystemExit):
+        main(["BallRun", "--clone", "-1", "--out", str(tmp_path / "other")])
+    assert "--clone takes a number of episodes >= 0, got -1" in capsys.readouterr().err
 
 
 def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):

@@ -739,6 +739,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
     name = get_task(args.task).name
     out = args.out or data_dir() / "policies" / name / f"limit-{args.cost_limit:g}-seed-{args.seed}"
+    if args.clone < 0:
+        p.error(f"--clone takes a number of episodes >= 0, got {args.clone}")
     pid = None
     if args.pid is not None:
         try:
