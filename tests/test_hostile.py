@@ -34,7 +34,7 @@ from hypothesis import strategies as st
 from stlrob import _core, cli
 
 SANITIZED = os.environ.get("STLROB_SANITIZED") == "1"
-SLOW = 20.0 if SANITIZED else 5.0  # CPU seconds a hostile call may take (superlinear work takes minutes; a loaded CI run once took 1.15 s)
+SLOW = 20.0 if SANITIZED else 5.0  # CPU seconds per hostile call (superlinear work takes minutes)
 INF = math.inf
 _HERE = Path(sys.executable).with_name("stlrob")
 EXE = [str(_HERE)] if _HERE.is_file() else [sys.executable, "-m", "stlrob.cli"]
