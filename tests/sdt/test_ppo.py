@@ -2,6 +2,7 @@
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -238,6 +239,9 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["BallRun", "--clone", "-1", "--out", str(tmp_path / "other")])
     assert "--clone takes a number of episodes >= 0, got -1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["BallRun", "--dagger", "2", "--out", str(tmp_path / "other")])
+    assert "needs --clone, got --dagger 2 --clone 0" in capsys.readouterr().err
 
 
 def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):
@@ -343,3 +347,35 @@ def test_a_cloned_run_starts_from_the_satisfying_scripted_episodes(tmp_path, mon
     monkeypatch.setattr(behavior, "_robustness", lambda task, signals: -1.0)
     with pytest.raises(RuntimeError, match="only 0 of 3 scripted episodes satisfy"):
         scripted_demonstrations("BallRun", 2, max_tries=3)
+
+
+def test_dagger_refits_the_clone_on_the_scripted_controllers_labels_of_its_own_states(tmp_path, monkeypatch):
+    """dagger_rounds: each round's new states are labelled with the noise-free scripted
+    controller's actions (replayed here from a fresh controller), the refit runs over the
+    demonstrations and all labels so far, and its reported MSE is the checkpoint's."""
+    pytest.importorskip("bullet_safety_gym")
+    from sdt.data import behavior, ppo
+    from sdt.data.tasks import get_task
+
+    fits = []
+    real_fit = ppo._fit_mean
+    monkeypatch.setattr(ppo, "_fit_mean", lambda torch, ac, norm, obs, act, steps, seed: fits.append((obs, act)) or
+                        real_fit(torch, ac, norm, obs, act, steps, seed))
+    cfg = PPOConfig(task="BallRun", total_steps=0, clone_episodes=2, clone_steps=400, dagger_rounds=2,
+                    dagger_episodes=1, seed=1)
+    said = []
+    train(cfg, tmp_path / "run", log=said.append)
+    rounds = json.loads((tmp_path / "run" / "clone.json").read_text())["dagger"]
+    assert [line.split(":")[1] for line in said[1:3]] == [" DAgger round 1", " DAgger round 2"]
+    assert len(fits) == 3 and len(rounds) == 2  # the clone, then one refit per round
+    demos = len(fits[0][0])
+    for r, (obs, act) in enumerate(fits[1:]):
+        new_obs, new_act = obs[len(fits[r][0]):], act[len(fits[r][0]):]
+        assert len(new_obs) == rounds[r]["length"] and np.array_equal(obs[:demos], fits[0][0])
+        expert = behavior.make_controller(get_task("BallRun"), 0.0, seed=1000 + r)
+        expert.knobs = replace(expert.knobs, noise=0.0)
+        expert.reset(new_obs[0], {})
+        assert np.allclose([expert.act(o, {}) for o in new_obs], new_act)
+    obs, act = fits[-1]
+    mse = float(((NumpyPolicy.load(tmp_path / "run" / "final.pt").mean(obs) - np.clip(act, -1, 1)) ** 2).mean())
+    assert mse == pytest.approx(rounds[-1]["mse"], rel=1e-6)

@@ -49,7 +49,7 @@ import json
 import math
 import time
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -58,7 +58,7 @@ import numpy as np
 from ..io import atomic_torch_save, atomic_write_bytes, load_checkpoint
 
 __all__ = ["PPOConfig", "Lagrange", "FSRL_PID", "gae", "NumpyPolicy", "train", "load_checkpoint", "SWEEPS", "export",
-           "scripted_demonstrations", "clone",
+           "scripted_demonstrations", "clone", "dagger",
            "packaged_policies", "POLICY_DIR"]
 
 #: Where the shipped behaviour policies live: ``<POLICY_DIR>/<Task>/limit-<L>-step-<N>.npz``.
@@ -94,6 +94,10 @@ class PPOConfig:
     #: family (:func:`scripted_demonstrations`, :func:`clone`); 0: from a random policy
     clone_episodes: int = 0
     clone_steps: int = 3000  #: Adam steps (minibatches of 256) of the cloning fit
+    #: DAgger rounds after the cloning fit (:func:`dagger`): the clone flies, the scripted
+    #: controller labels the states it visits, and the fit goes on over all labels so far
+    dagger_rounds: int = 0
+    dagger_episodes: int = 10  #: the clone's episodes per DAgger round
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -292,6 +296,10 @@ def clone(torch, ac, norm: RunningNorm, obs: np.ndarray, actions: np.ndarray, st
     demonstrations, then the policy mean fit to their actions (clipped to the action
     box) by mean squared error.  Returns the final MSE over all demonstrations."""
     norm.update(obs)
+    return _fit_mean(torch, ac, norm, obs, actions, steps, seed)
+
+
+def _fit_mean(torch, ac, norm: RunningNorm, obs, actions, steps: int, seed: int) -> float:
     x = torch.as_tensor(norm(obs))
     y = torch.as_tensor(np.clip(actions, -1.0, 1.0))
     opt = torch.optim.Adam(ac.pi.parameters(), lr=1e-3)
@@ -304,6 +312,62 @@ def clone(torch, ac, norm: RunningNorm, obs: np.ndarray, actions: np.ndarray, st
         opt.step()
     with torch.no_grad():
         return float(((ac.pi(x) - y) ** 2).mean())
+
+
+class _Labelled:
+    """Plays the policy mean of ``ac`` and records each state with the action the
+    scripted controller (aggressiveness ``_CLONE_LEVELS[0]``, noise-free) takes there."""
+
+    def __init__(self, torch, ac, norm: RunningNorm, task, seed: int):
+        from .behavior import make_controller
+
+        self.torch, self.ac, self.norm = torch, ac, norm
+        self.expert = make_controller(task, _CLONE_LEVELS[0], seed=seed)
+        self.expert.knobs = replace(self.expert.knobs, noise=0.0)
+        self.obs, self.labels = [], []
+
+    def reset(self, obs, info):
+        self.expert.reset(obs, info)
+
+    def act(self, obs, info):
+        obs = np.asarray(obs, np.float64)
+        self.obs.append(obs)
+        self.labels.append(self.expert.act(obs, info))
+        with self.torch.no_grad():
+            mean = self.ac.pi(self.torch.as_tensor(self.norm(obs[None])))[0].numpy()
+        return np.clip(mean, -1.0, 1.0).astype(np.float32)
+
+
+def dagger(torch, ac, norm: RunningNorm, task_name: str, obs: np.ndarray, actions: np.ndarray, rounds: int,
+           episodes: int, steps: int, seed: int = 0) -> List[dict]:
+    """DAgger (Ross et al., 2011) after :func:`clone`: each round the clone flies
+    ``episodes`` episodes with its mean action, the scripted controller labels every state
+    it visits, and the fit goes on for ``steps`` Adam steps over the demonstrations and all
+    labels so far (the demonstrations' observation statistics kept).  A clone of a fast,
+    unstable system drifts off the demonstrated states and crashes; the labels teach it
+    the way back.  Returns, per round, the clone's episodes before its refit: the share
+    satisfying the specification, their mean return and length, and the MSE after."""
+    from .behavior import _robustness
+    from .envs import make_env
+    from .episodes import run_episode
+    from .tasks import get_task
+
+    if rounds == 0:
+        return []
+    task = get_task(task_name)
+    env = make_env(task.name, seed=seed + 1)
+    xs, ys, report = [obs], [actions], []
+    for r in range(rounds):
+        player = _Labelled(torch, ac, norm, task, seed=seed * 1000 + r)
+        eps = [run_episode(env, task, player, episode_index=10_000 + r * episodes + i) for i in range(episodes)]
+        xs.append(np.stack(player.obs))
+        ys.append(np.stack(player.labels))
+        mse = _fit_mean(torch, ac, norm, np.concatenate(xs), np.concatenate(ys), steps, seed=seed + r + 1)
+        report.append({"satisfy": float(np.mean([_robustness(task, e.signals()) > 0 for e in eps])),
+                       "return": float(np.mean([np.sum(e.rewards) for e in eps])),
+                       "length": float(np.mean([len(e.actions) for e in eps])), "mse": mse})
+    env.close()
+    return report
 
 
 # ---------------------------------------------------------------------------- training
@@ -341,8 +405,9 @@ def _check_same_run(config_path: Path, cfg: PPOConfig) -> None:
         return
     before = json.loads(config_path.read_text())
     now = json.loads(json.dumps(asdict(cfg), default=str))
-    changed = [f"{k}={before.get(k)!r} there, {now[k]!r} here" for k in now
-               if k not in _RESUMABLE_CHANGES and before.get(k) != now[k]]
+    default = json.loads(json.dumps(asdict(PPOConfig()), default=str))  # for settings added since
+    changed = [f"{k}={before.get(k, default[k])!r} there, {now[k]!r} here" for k in now
+               if k not in _RESUMABLE_CHANGES and before.get(k, default[k]) != now[k]]
     if changed:
         msg = (f"{config_path.parent} holds a run with other settings ({'; '.join(changed)}); "
                "resume it with its own settings or train into another folder")
@@ -414,10 +479,16 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     elif cfg.clone_episodes:
         obs_d, act_d, summary = scripted_demonstrations(task.name, cfg.clone_episodes, seed=cfg.seed)
         summary["mse"] = clone(torch, ac, norm, obs_d, act_d, cfg.clone_steps, seed=cfg.seed)
+        summary["dagger"] = dagger(torch, ac, norm, task.name, obs_d, act_d, cfg.dagger_rounds, cfg.dagger_episodes,
+                                   cfg.clone_steps // 2, seed=cfg.seed)
         atomic_write_bytes(out_dir / "clone.json", json.dumps(summary, indent=1).encode())
         log(f"{task.name} limit={cfg.cost_limit:g}: cloned {summary['kept']} satisfying scripted episodes "
             f"(of {summary['tried']}; returns {summary['return_min']:.0f}-{summary['return_max']:.0f}), "
             f"mse {summary['mse']:.4f}")
+        for r, row in enumerate(summary["dagger"]):
+            log(f"{task.name} limit={cfg.cost_limit:g}: DAgger round {r + 1}: the clone satisfied "
+                f"{row['satisfy']:.2f} of its episodes (return {row['return']:.0f}, length {row['length']:.0f}); "
+                f"refit mse {row['mse']:.4f}")
     next_ckpt = (steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     # A resumed run restarts the episode that was in progress from a fresh reset (seeded by
     # the step count), so it is not bit-identical to an uninterrupted run.
@@ -551,6 +622,7 @@ class Sweep:
     branch: Optional[int] = None
     clone_episodes: int = 0  #: PPOConfig.clone_episodes of its runs (0: from a random policy)
     init_log_std: float = PPOConfig.init_log_std  #: PPOConfig.init_log_std of its runs
+    dagger_rounds: int = 0  #: PPOConfig.dagger_rounds of its runs
 
 
 _LIMITS = (math.inf, 0.0, 10.0, 20.0, 40.0, 80.0)
@@ -607,7 +679,8 @@ def _sweep_config(task: str, limit: float) -> PPOConfig:
     sweep = SWEEPS[task]
     return PPOConfig(task=task, cost_limit=limit, total_steps=sweep.steps, seed=0,
                      checkpoint_every=sweep.checkpoint_every, lagrange_pid=sweep.pid,
-                     clone_episodes=sweep.clone_episodes, init_log_std=sweep.init_log_std)
+                     clone_episodes=sweep.clone_episodes, init_log_std=sweep.init_log_std,
+                     dagger_rounds=sweep.dagger_rounds)
 
 
 def train_sweep_run(task: str, limit: float, runs_dir, log=print) -> Path:
@@ -730,6 +803,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
                    help=f"PID multiplier gains (FSRL's: {','.join(map(str, FSRL_PID))}); default gradient ascent")
     p.add_argument("--clone", type=int, default=0, metavar="N",
                    help="start from a policy cloned from N satisfying scripted episodes (default: a random policy)")
+    p.add_argument("--dagger", type=int, default=0, metavar="R",
+                   help="after --clone, R DAgger rounds in which the scripted controller labels the clone's states")
     p.add_argument("--init-log-std", type=float, default=PPOConfig.init_log_std,
                    help="initial log standard deviation of the policy's actions")
     p.add_argument("--out", default=None, help="run dir (default <data_dir>/policies/<Task>/limit-<L>-seed-<S>)")
@@ -741,6 +816,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     out = args.out or data_dir() / "policies" / name / f"limit-{args.cost_limit:g}-seed-{args.seed}"
     if args.clone < 0:
         p.error(f"--clone takes a number of episodes >= 0, got {args.clone}")
+    if args.dagger < 0 or (args.dagger and not args.clone):
+        p.error(f"--dagger takes a number of rounds >= 0 and needs --clone, got --dagger {args.dagger} "
+                f"--clone {args.clone}")
     pid = None
     if args.pid is not None:
         try:
@@ -751,7 +829,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
     cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
                     checkpoint_every=args.checkpoint_every, lagrange_pid=pid, clone_episodes=args.clone,
-                    init_log_std=args.init_log_std)
+                    init_log_std=args.init_log_std, dagger_rounds=args.dagger)
     try:
         _check_same_run(Path(out) / "config.json", cfg)
     except ValueError as e:
