@@ -379,3 +379,16 @@ def test_dagger_refits_the_clone_on_the_scripted_controllers_labels_of_its_own_s
     obs, act = fits[-1]
     mse = float(((NumpyPolicy.load(tmp_path / "run" / "final.pt").mean(obs) - np.clip(act, -1, 1)) ** 2).mean())
     assert mse == pytest.approx(rounds[-1]["mse"], rel=1e-6)
+
+
+def test_a_run_saved_before_a_setting_existed_resumes_under_its_default(tmp_path):
+    from dataclasses import asdict
+
+    from sdt.data import ppo
+
+    old = json.loads(json.dumps(asdict(PPOConfig(task="BallRun")), default=str))
+    del old["dagger_rounds"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    ppo._check_same_run(tmp_path / "config.json", PPOConfig(task="BallRun"))
+    with pytest.raises(ValueError, match="dagger_rounds=0 there, 2 here"):
+        ppo._check_same_run(tmp_path / "config.json", PPOConfig(task="BallRun", dagger_rounds=2))
