@@ -126,8 +126,15 @@ def test_cli_end_to_end(tmp_path):
     assert r.returncode == 2 and "sdt collect BallRun --preset nope" in r.stderr
 
 
-def test_find_checkpoints_skips_duplicate_final(tmp_path):
+def test_find_checkpoints_skips_duplicate_final(tmp_path, monkeypatch):
+    from sdt.data import ppo
     from sdt.data.collect import find_checkpoints
+
+    shipped = ppo.packaged_policies("BallRun")
+    monkeypatch.setattr(ppo, "POLICY_DIR", tmp_path / "shipped")  # DroneReach ships none here
+    (tmp_path / "shipped" / "BallRun").mkdir(parents=True)
+    for p in shipped:
+        (tmp_path / "shipped" / "BallRun" / p.name).write_bytes(p.read_bytes())
 
     run = tmp_path / "policies" / "DroneReach" / "limit-inf-seed-0"
     run.mkdir(parents=True)
@@ -139,11 +146,9 @@ def test_find_checkpoints_skips_duplicate_final(tmp_path):
     names = [(p.parent.name, p.name) for p in find_checkpoints("DroneReach", tmp_path)]
     assert names == [("limit-inf-seed-0", "step-00100000.pt"), ("limit-inf-seed-0", "step-00200000.pt"),
                      ("short", "final.pt")]
-    from sdt.data.ppo import packaged_policies
-
-    shipped = packaged_policies("BallRun")  # no user policies for BallRun here: only the shipped ones
+    shipped = ppo.packaged_policies("BallRun")  # no user policies for BallRun here: only the shipped ones
     assert find_checkpoints("BallRun", tmp_path) == shipped and all(p.suffix == ".npz" for p in shipped)
-    assert packaged_policies("DroneReach") == []  # (the DroneReach names above are all the user's)
+    assert shipped and ppo.packaged_policies("DroneReach") == []  # (the DroneReach names above are the user's)
 
 
 def test_knobs_and_shipped_policy_episodes(tmp_path):

@@ -314,6 +314,7 @@ def test_the_sweep_command_trains_one_limit_or_refuses(tmp_path, monkeypatch, ca
 
     trained = []
     monkeypatch.setattr(ppo, "train_sweep_run", lambda task, limit, runs: trained.append((task, limit)) or runs)
+    monkeypatch.delitem(ppo.SWEEPS, "DroneReach")
     ppo.main(["sweep", "ballrun", "--limit", "10", "--runs", str(tmp_path)])
     assert trained == [("BallRun", 10.0)]
     for args, said in ((["BallRun", "--limit", "3"], "BallRun's sweep has no limit 3"),

@@ -646,6 +646,11 @@ SWEEPS: Dict[str, Sweep] = {
     # Limit 80 is left out to halve the last wave of runs (two train side by side).
     "CarReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
                       clone_episodes=40, init_log_std=-1.0),
+    # DroneReach's PPO from scratch never learned to fly (docs/data.md section 7), and a plain
+    # clone of the scripted drones crashes once it drifts off their states, so its runs start
+    # from a clone refit by DAgger; otherwise CarReach's settings, at 160k steps.
+    "DroneReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 160_000, 40_000, pid=FSRL_PID, export_every=1,
+                        clone_episodes=40, init_log_std=-1.0, dagger_rounds=8),
 }
 
 
