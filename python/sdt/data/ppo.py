@@ -33,12 +33,16 @@ with ``branch`` starts its constrained runs from the unconstrained run's checkpo
 step (:func:`branch`), for tasks where a constrained run from scratch never learns the task.
 A sweep with ``clone_episodes`` starts every run from a policy cloned from that many
 satisfying episodes of the task's scripted family (:func:`scripted_demonstrations`,
-:func:`clone`), for tasks where PPO from scratch never finds the safe way (CarReach):
+:func:`clone`), for tasks where PPO from scratch never finds the safe way (CarReach);
+``dagger_rounds`` then refits the clone on the scripted controller's labels of the states
+the clone itself visits (:func:`dagger`), for systems where a plain clone drifts off the
+demonstrated states and crashes (DroneReach):
 
     python -m sdt.data.ppo sweep BallCircle      # train the sweep (resumable per run) and export it
     python -m sdt.data.ppo sweep CarReach --limit 10   # one run of it (runs can train side by side)
     python -m sdt.data.ppo BallRun --cost-limit 10 --steps 300000 --out DIR   # one run
     python -m sdt.data.ppo CarReach --cost-limit 10 --clone 40 --init-log-std -1 --out DIR  # one, cloned first
+    python -m sdt.data.ppo DroneReach --cost-limit 10 --clone 40 --dagger 8 --init-log-std -1 --out DIR
 """
 
 from __future__ import annotations
