@@ -380,6 +380,8 @@ def test_dagger_refits_the_clone_on_the_scripted_controllers_labels_of_its_own_s
     obs, act = fits[-1]
     mse = float(((NumpyPolicy.load(tmp_path / "run" / "final.pt").mean(obs) - np.clip(act, -1, 1)) ** 2).mean())
     assert mse == pytest.approx(rounds[-1]["mse"], rel=1e-6)
+    with pytest.raises(ValueError, match="needs clone_episodes > 0"):
+        train(PPOConfig(task="BallRun", total_steps=0, dagger_rounds=2), tmp_path / "none")
 
 
 def test_a_run_saved_before_a_setting_existed_resumes_under_its_default(tmp_path):

@@ -445,6 +445,10 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     from .envs import make_env
     from .tasks import get_task
 
+    if cfg.dagger_rounds < 0 or (cfg.dagger_rounds and not cfg.clone_episodes):
+        msg = (f"dagger_rounds={cfg.dagger_rounds}: DAgger takes a number of rounds >= 0 and refits a clone, "
+               f"so it needs clone_episodes > 0 (got {cfg.clone_episodes})")
+        raise ValueError(msg)
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     task = get_task(cfg.task)
