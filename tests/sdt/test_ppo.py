@@ -238,10 +238,10 @@ def test_the_single_run_command_resumes(tmp_path, capsys):
     assert "clone_episodes=0 there, 3 here" in err and "init_log_std=-0.5 there, -1.0 here" in err
     with pytest.raises(SystemExit):
         main(["BallRun", "--clone", "-1", "--out", str(tmp_path / "other")])
-    assert "--clone takes a number of episodes >= 0, got -1" in capsys.readouterr().err
+    assert "clone_episodes (--clone) takes a number of episodes >= 0, got -1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["BallRun", "--dagger", "2", "--out", str(tmp_path / "other")])
-    assert "needs --clone, got --dagger 2 --clone 0" in capsys.readouterr().err
+    assert "needs clone_episodes (--clone) > 0, got dagger_rounds=2, clone_episodes=0" in capsys.readouterr().err
 
 
 def test_a_branched_run_continues_the_source_under_its_own_limit(tmp_path):
@@ -380,8 +380,8 @@ def test_dagger_refits_the_clone_on_the_scripted_controllers_labels_of_its_own_s
     obs, act = fits[-1]
     mse = float(((NumpyPolicy.load(tmp_path / "run" / "final.pt").mean(obs) - np.clip(act, -1, 1)) ** 2).mean())
     assert mse == pytest.approx(rounds[-1]["mse"], rel=1e-6)
-    with pytest.raises(ValueError, match="needs clone_episodes > 0"):
-        train(PPOConfig(task="BallRun", total_steps=0, dagger_rounds=2), tmp_path / "none")
+    with pytest.raises(ValueError, match=r"needs clone_episodes \(--clone\) > 0"):
+        PPOConfig(task="BallRun", dagger_rounds=2)
 
 
 def test_a_run_saved_before_a_setting_existed_resumes_under_its_default(tmp_path):
@@ -394,4 +394,4 @@ def test_a_run_saved_before_a_setting_existed_resumes_under_its_default(tmp_path
     (tmp_path / "config.json").write_text(json.dumps(old))
     ppo._check_same_run(tmp_path / "config.json", PPOConfig(task="BallRun"))
     with pytest.raises(ValueError, match="dagger_rounds=0 there, 2 here"):
-        ppo._check_same_run(tmp_path / "config.json", PPOConfig(task="BallRun", dagger_rounds=2))
+        ppo._check_same_run(tmp_path / "config.json", PPOConfig(task="BallRun", clone_episodes=3, dagger_rounds=2))

@@ -103,6 +103,17 @@ class PPOConfig:
     dagger_rounds: int = 0
     dagger_episodes: int = 10  #: the clone's episodes per DAgger round
 
+    def __post_init__(self):
+        msg = None
+        if self.clone_episodes < 0:
+            msg = f"clone_episodes (--clone) takes a number of episodes >= 0, got {self.clone_episodes}"
+        elif self.dagger_rounds < 0 or (self.dagger_rounds and not self.clone_episodes):
+            msg = (f"dagger_rounds (--dagger) takes a number of rounds >= 0 and refits a clone, so it needs "
+                   f"clone_episodes (--clone) > 0, got dagger_rounds={self.dagger_rounds}, "
+                   f"clone_episodes={self.clone_episodes}")
+        if msg:
+            raise ValueError(msg)
+
 
 # ---------------------------------------------------------------------------- pieces
 
@@ -445,10 +456,6 @@ def train(cfg: PPOConfig, out_dir, log=print, resume: bool = False) -> List[Epoc
     from .envs import make_env
     from .tasks import get_task
 
-    if cfg.dagger_rounds < 0 or (cfg.dagger_rounds and not cfg.clone_episodes):
-        msg = (f"dagger_rounds={cfg.dagger_rounds}: DAgger takes a number of rounds >= 0 and refits a clone, "
-               f"so it needs clone_episodes > 0 (got {cfg.clone_episodes})")
-        raise ValueError(msg)
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     task = get_task(cfg.task)
@@ -827,11 +834,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
     name = get_task(args.task).name
     out = args.out or data_dir() / "policies" / name / f"limit-{args.cost_limit:g}-seed-{args.seed}"
-    if args.clone < 0:
-        p.error(f"--clone takes a number of episodes >= 0, got {args.clone}")
-    if args.dagger < 0 or (args.dagger and not args.clone):
-        p.error(f"--dagger takes a number of rounds >= 0 and needs --clone, got --dagger {args.dagger} "
-                f"--clone {args.clone}")
     pid = None
     if args.pid is not None:
         try:
@@ -840,10 +842,10 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             pid = ()
         if len(pid) != 3 or not all(math.isfinite(x) and x >= 0 for x in pid):
             p.error(f"--pid takes three non-negative numbers KP,KI,KD, got {args.pid!r}")
-    cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
-                    checkpoint_every=args.checkpoint_every, lagrange_pid=pid, clone_episodes=args.clone,
-                    init_log_std=args.init_log_std, dagger_rounds=args.dagger)
     try:
+        cfg = PPOConfig(task=name, cost_limit=args.cost_limit, total_steps=args.steps, seed=args.seed,
+                        checkpoint_every=args.checkpoint_every, lagrange_pid=pid, clone_episodes=args.clone,
+                        init_log_std=args.init_log_std, dagger_rounds=args.dagger)
         _check_same_run(Path(out) / "config.json", cfg)
     except ValueError as e:
         p.error(str(e))
