@@ -3,6 +3,12 @@ cells) and print each file's rate and the pooled reward / cost / rate, mean retu
 robustness: the figures docs/results.md gives over several runs or several data builds.
 
     python tools/pool_evals.py results/replication/val100/BallCircle-sdt-seed*-val100-mean.json
+
+With `--paired BASE... --`, file i is compared with BASE i episode by episode (matched by
+seed and episode index, so both must hold the same starts): the rate difference, its
+paired standard error and the reward difference.
+
+    python tools/pool_evals.py --paired val/*-fixed.json -- val/*-mean.json
 """
 
 from __future__ import annotations
@@ -12,31 +18,68 @@ import json
 from pathlib import Path
 from typing import List, Sequence
 
+import numpy as np
 from sdt.evaluate import summarize
+
+
+def _episodes(path: Path) -> List[dict]:
+    eps = json.loads(Path(path).read_text())["episodes"]
+    if not eps:
+        msg = f"{path}: no episodes"
+        raise ValueError(msg)
+    return eps
+
+
+def _rate(eps: Sequence[dict]) -> float:
+    return sum(bool(e["satisfied"]) for e in eps) / len(eps)
 
 
 def pooled(paths: Sequence[Path]) -> dict:
     """Per file rates and the summary of all their episodes together."""
-    episodes: List[dict] = []
-    rates = []
-    for p in paths:
-        eps = json.loads(Path(p).read_text())["episodes"]
-        if not eps:
-            msg = f"{p}: no episodes"
+    per_file = [_episodes(p) for p in paths]
+    return {"rates": [_rate(eps) for eps in per_file], "summary": summarize([e for eps in per_file for e in eps])}
+
+
+def paired(base: Sequence[Path], paths: Sequence[Path]) -> dict:
+    """Episode-by-episode comparison of each file with its base file (same order)."""
+    if len(base) != len(paths):
+        msg = f"--paired has {len(base)} files, against {len(paths)}"
+        raise ValueError(msg)
+    sat, reward, per_file = [], [], []
+    for b, p in zip(base, paths):
+        a_eps = {(e["seed"], e["episode"]): e for e in _episodes(b)}
+        b_eps = {(e["seed"], e["episode"]): e for e in _episodes(p)}
+        if a_eps.keys() != b_eps.keys():
+            msg = f"{p} and {b} do not hold the same (seed, episode) starts"
             raise ValueError(msg)
-        rates.append(sum(bool(e["satisfied"]) for e in eps) / len(eps))
-        episodes += eps
-    return {"rates": rates, "summary": summarize(episodes)}
+        keys = sorted(a_eps)
+        sat += [float(b_eps[k]["satisfied"]) - float(a_eps[k]["satisfied"]) for k in keys]
+        reward += [b_eps[k]["normalized_return"] - a_eps[k]["normalized_return"] for k in keys]
+        per_file.append(_rate([b_eps[k] for k in keys]) - _rate([a_eps[k] for k in keys]))
+    d = np.asarray(sat)
+    return {"pairs": len(d), "rate_diff": float(d.mean()), "rate_diff_se": float(d.std(ddof=1) / np.sqrt(len(d))),
+            "rate_diff_per_file": per_file, "reward_diff": float(np.mean(reward))}
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="+", type=Path)
-    out = pooled(ap.parse_args(argv).files)
-    s = out["summary"]
-    print(f"episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in out["rates"]))
-    print(f"reward {s['reward']:.3f}  cost {s['cost']:.2f}  rate {s['rate']:.3f}  "
-          f"return {s['return']:.0f}  robustness {s['robustness']:+.4f}")
+    ap.add_argument("--paired", nargs="+", type=Path, metavar="BASE",
+                    help="compare each file with these, in order (end the list with --)")
+    args = ap.parse_args(argv)
+    for name, paths in (("base", args.paired), ("files", args.files)):
+        if paths is None:
+            continue
+        out = pooled(paths)
+        s = out["summary"]
+        print(f"{name}: episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in out["rates"]))
+        print(f"reward {s['reward']:.3f}  cost {s['cost']:.2f}  rate {s['rate']:.3f}  "
+              f"return {s['return']:.0f}  robustness {s['robustness']:+.4f}")
+    if args.paired:
+        d = paired(args.paired, args.files)
+        print(f"files - base over {d['pairs']} paired episodes: rate {d['rate_diff']:+.3f} "
+              f"(paired SE {d['rate_diff_se']:.3f}; per file " + ", ".join(f"{r:+.2f}" for r in d["rate_diff_per_file"])
+              + f"), reward {d['reward_diff']:+.3f}")
 
 
 if __name__ == "__main__":

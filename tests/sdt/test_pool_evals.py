@@ -34,3 +34,39 @@ def test_refuses_a_result_without_episodes(tmp_path):
     (tmp_path / "empty.json").write_text(json.dumps({"episodes": []}))
     with pytest.raises(ValueError, match="no episodes"):
         pool_evals.pooled([tmp_path / "empty.json"])
+
+
+def _write(path, eps):
+    path.write_text(json.dumps({"episodes": eps}))
+    return path
+
+
+def _at(ep, index, reward):
+    return {**ep, "episode": index, "normalized_return": reward}
+
+
+def test_paired_difference_matches_a_hand_computation(tmp_path, capsys):
+    # two runs; run 1 flips episodes 1 (0 -> 1) and 2 (1 -> 0), run 2 flips episode 0 (0 -> 1)
+    base = [_write(tmp_path / "b0.json", [_at(_episode(0, s, 0, 0), i, 0.5) for i, s in enumerate([1, 0, 1, 1])]),
+            _write(tmp_path / "b1.json", [_at(_episode(0, s, 0, 0), i, 0.5) for i, s in enumerate([0, 1])])]
+    shuffled = reversed(list(enumerate([1, 1, 0, 1])))  # pairs are matched by episode index, not by order
+    new = [_write(tmp_path / "n0.json", [_at(_episode(0, s, 0, 0), i, 0.7) for i, s in shuffled]),
+           _write(tmp_path / "n1.json", [_at(_episode(0, s, 0, 0), i, 0.2) for i, s in enumerate([1, 1])])]
+    d = pool_evals.paired(base, new)
+    diffs = [0, 1, -1, 0, 1, 0]
+    assert d["pairs"] == 6 and d["rate_diff"] == pytest.approx(1 / 6)
+    mean = 1 / 6
+    assert d["rate_diff_se"] == pytest.approx((sum((x - mean) ** 2 for x in diffs) / 5) ** 0.5 / 6 ** 0.5)
+    assert d["rate_diff_per_file"] == [pytest.approx(0.0), pytest.approx(0.5)]
+    assert d["reward_diff"] == pytest.approx((4 * 0.2 + 2 * -0.3) / 6)
+    pool_evals.main(["--paired", str(base[0]), str(base[1]), "--", str(new[0]), str(new[1])])
+    assert "rate +0.167" in capsys.readouterr().out
+
+
+def test_paired_refuses_different_starts(tmp_path):
+    a = _write(tmp_path / "a.json", [_at(_episode(0, True, 0, 0), i, 0.5) for i in range(3)])
+    b = _write(tmp_path / "b.json", [_at(_episode(1, True, 0, 0), i, 0.5) for i in range(3)])
+    with pytest.raises(ValueError, match="same .seed, episode. starts"):
+        pool_evals.paired([a], [b])
+    with pytest.raises(ValueError, match="1 files, against 2"):
+        pool_evals.paired([a], [a, b])
