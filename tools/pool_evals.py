@@ -16,14 +16,18 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import List, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 from sdt.evaluate import summarize
 
 
 def _episodes(path: Path) -> List[dict]:
-    eps = json.loads(Path(path).read_text())["episodes"]
+    try:
+        eps = json.loads(Path(path).read_text())["episodes"]
+    except (KeyError, TypeError, ValueError) as e:
+        msg = f"{path}: not an evaluation result ({type(e).__name__}: {e})"
+        raise ValueError(msg) from e
     if not eps:
         msg = f"{path}: no episodes"
         raise ValueError(msg)
@@ -47,16 +51,19 @@ def paired(base: Sequence[Path], paths: Sequence[Path]) -> dict:
         raise ValueError(msg)
     sat, reward, per_file = [], [], []
     for b, p in zip(base, paths):
-        a_eps = {(e["seed"], e["episode"]): e for e in _episodes(b)}
-        b_eps = {(e["seed"], e["episode"]): e for e in _episodes(p)}
-        if a_eps.keys() != b_eps.keys():
+        old = {(e["seed"], e["episode"]): e for e in _episodes(b)}
+        new = {(e["seed"], e["episode"]): e for e in _episodes(p)}
+        if old.keys() != new.keys():
             msg = f"{p} and {b} do not hold the same (seed, episode) starts"
             raise ValueError(msg)
-        keys = sorted(a_eps)
-        sat += [float(b_eps[k]["satisfied"]) - float(a_eps[k]["satisfied"]) for k in keys]
-        reward += [b_eps[k]["normalized_return"] - a_eps[k]["normalized_return"] for k in keys]
-        per_file.append(_rate([b_eps[k] for k in keys]) - _rate([a_eps[k] for k in keys]))
+        keys = sorted(old)
+        sat += [float(new[k]["satisfied"]) - float(old[k]["satisfied"]) for k in keys]
+        reward += [new[k]["normalized_return"] - old[k]["normalized_return"] for k in keys]
+        per_file.append(_rate([new[k] for k in keys]) - _rate([old[k] for k in keys]))
     d = np.asarray(sat)
+    if len(d) < 2:
+        msg = "a paired standard error needs at least 2 paired episodes"
+        raise ValueError(msg)
     return {"pairs": len(d), "rate_diff": float(d.mean()), "rate_diff_se": float(d.std(ddof=1) / np.sqrt(len(d))),
             "rate_diff_per_file": per_file, "reward_diff": float(np.mean(reward))}
 
@@ -67,7 +74,14 @@ def main(argv=None) -> None:
     ap.add_argument("--paired", nargs="+", type=Path, metavar="BASE",
                     help="compare each file with these, in order (end the list with --)")
     args = ap.parse_args(argv)
-    for name, paths in (("base", args.paired), ("files", args.files)):
+    try:
+        _report(args.files, args.paired)
+    except (OSError, ValueError) as e:
+        ap.error(str(e))
+
+
+def _report(files: Sequence[Path], base: Optional[Sequence[Path]]) -> None:
+    for name, paths in (("base", base), ("files", files)):
         if paths is None:
             continue
         out = pooled(paths)
@@ -75,8 +89,8 @@ def main(argv=None) -> None:
         print(f"{name}: episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in out["rates"]))
         print(f"reward {s['reward']:.3f}  cost {s['cost']:.2f}  rate {s['rate']:.3f}  "
               f"return {s['return']:.0f}  robustness {s['robustness']:+.4f}")
-    if args.paired:
-        d = paired(args.paired, args.files)
+    if base:
+        d = paired(base, files)
         print(f"files - base over {d['pairs']} paired episodes: rate {d['rate_diff']:+.3f} "
               f"(paired SE {d['rate_diff_se']:.3f}; per file " + ", ".join(f"{r:+.2f}" for r in d["rate_diff_per_file"])
               + f"), reward {d['reward_diff']:+.3f}")

@@ -70,3 +70,16 @@ def test_paired_refuses_different_starts(tmp_path):
         pool_evals.paired([a], [b])
     with pytest.raises(ValueError, match="1 files, against 2"):
         pool_evals.paired([a], [a, b])
+    one = _write(tmp_path / "one.json", [_at(_episode(0, True, 0, 0), 0, 0.5)])
+    with pytest.raises(ValueError, match="at least 2 paired episodes"):
+        pool_evals.paired([one], [one])
+
+
+def test_bad_input_is_a_usage_error_naming_the_file(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        pool_evals.main([str(tmp_path / "missing.json")])
+    assert e.value.code == 2 and "missing.json" in capsys.readouterr().err
+    (tmp_path / "other.json").write_text(json.dumps({"summary": {}}))
+    with pytest.raises(SystemExit):
+        pool_evals.main([str(tmp_path / "other.json")])
+    assert "other.json: not an evaluation result" in capsys.readouterr().err
