@@ -1,6 +1,7 @@
 """Pool the episodes of several evaluation results (`sdt eval --json` files or experiment
-cells) and print each file's rate and the pooled reward / cost / rate, mean return and
-robustness: the figures docs/results.md gives over several runs or several data builds.
+cells) and print each file's rate (with their mean and standard error over files, the
+spread of training seeds when each file is one run) and the pooled reward / cost / rate,
+mean return and robustness: the figures docs/results.md gives over several runs or builds.
 
     python tools/pool_evals.py results/replication/val100/BallCircle-sdt-seed*-val100-mean.json
 
@@ -86,7 +87,11 @@ def _report(files: Sequence[Path], base: Optional[Sequence[Path]]) -> None:
             continue
         out = pooled(paths)
         s = out["summary"]
-        print(f"{name}: episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in out["rates"]))
+        rates = np.asarray(out["rates"])
+        spread = ""
+        if len(rates) > 1:
+            spread = f" (mean {rates.mean():.3f}, SE over files {rates.std(ddof=1) / np.sqrt(len(rates)):.3f})"
+        print(f"{name}: episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in rates) + spread)
         print(f"reward {s['reward']:.3f}  cost {s['cost']:.2f}  rate {s['rate']:.3f}  "
               f"return {s['return']:.0f}  robustness {s['robustness']:+.4f}")
     if base:

@@ -27,7 +27,8 @@ def test_pools_the_episodes_of_every_file(tmp_path, capsys):
     assert s["episodes"] == 5 and s["rate"] == pytest.approx(3 / 5)  # pooled, not the mean of 0.5 and 2/3
     assert s["reward"] == pytest.approx((50 + 70 + 30 + 40 + 90) / 500) and s["cost"] == pytest.approx(6 / 5)
     pool_evals.main([str(tmp_path / "a.json"), str(tmp_path / "b.json")])
-    assert "rate per file 0.50, 0.67" in capsys.readouterr().out
+    se = (((0.5 - 7 / 12) ** 2 + (2 / 3 - 7 / 12) ** 2) / 1) ** 0.5 / 2 ** 0.5  # sample std over the 2 files / sqrt(2)
+    assert f"rate per file 0.50, 0.67 (mean 0.583, SE over files {se:.3f})" in capsys.readouterr().out
 
 
 def test_refuses_a_result_without_episodes(tmp_path):
