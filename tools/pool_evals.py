@@ -32,6 +32,10 @@ def _episodes(path: Path) -> List[dict]:
     if not eps:
         msg = f"{path}: no episodes"
         raise ValueError(msg)
+    missing = {"seed", "episode", "satisfied", "normalized_return"} - set.intersection(*(set(e) for e in eps))
+    if missing:
+        msg = f"{path}: episodes without {', '.join(sorted(missing))}"
+        raise ValueError(msg)
     return eps
 
 

@@ -84,3 +84,7 @@ def test_bad_input_is_a_usage_error_naming_the_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         pool_evals.main([str(tmp_path / "other.json")])
     assert "other.json: not an evaluation result" in capsys.readouterr().err
+    (tmp_path / "keys.json").write_text(json.dumps({"episodes": [_episode(0, True, 1, 0), {"seed": 0, "episode": 1}]}))
+    with pytest.raises(SystemExit):
+        pool_evals.main([str(tmp_path / "keys.json")])
+    assert "keys.json: episodes without normalized_return, satisfied" in capsys.readouterr().err
