@@ -203,15 +203,28 @@ def cmd_train(a) -> int:
 class EvalArgs:
     run: str = arg("", "run directory or checkpoint file", positional=True)
     json: Optional[str] = arg(None, "write results here (default RUN/eval-SCHEDULE.json)")
+    traces: Optional[str] = arg(None, "also write every episode's signals (what the monitor saw) to this .npz: "
+                                "signals (the episodes' rows, concatenated), lengths, seed, episode, robustness, names")
 
 
 def cmd_eval(a) -> int:
+    import io
+
+    import numpy as np
+
     from .evaluate import EvalConfig, evaluate, format_table
     from .io import atomic_write_bytes
 
-    res = evaluate(a.run, from_args(EvalConfig, a))
+    res = evaluate(a.run, from_args(EvalConfig, a), traces=bool(a.traces))
     run = Path(a.run)
     out = Path(a.json) if a.json else (run if run.is_dir() else run.parent) / f"eval-{a.schedule}.json"
+    if a.traces:
+        tr, eps = res.pop("traces"), res["episodes"]
+        buf = io.BytesIO()
+        np.savez(buf, names=np.array(tr["names"]), lengths=np.array([len(x) for x in tr["signals"]]),
+                 signals=np.concatenate(tr["signals"]), seed=np.array([e["seed"] for e in eps]),
+                 episode=np.array([e["episode"] for e in eps]), robustness=np.array([e["robustness"] for e in eps]))
+        atomic_write_bytes(a.traces, buf.getvalue())
     atomic_write_bytes(out, json.dumps(res, indent=2).encode())
     print(format_table([{"name": f"{res['algo']} ({res['task']})", "summary": res["summary"]}]))
     print(f"monitor share of a rollout step: {100 * res['summary']['monitor_share']:.2f}%   results: {out}")

@@ -238,14 +238,18 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
             "cost": float(rec.relabel_cost().sum()), "cost_exact": float(rec.relabel_cost("exact").sum()),
             "env_cost": float(sum(rec.costs)),
             "robustness": float(robustness), "satisfied": bool(robustness > 0),
+            "signals": np.asarray(sig_rows[i], dtype=np.float64).reshape(-1, len(monitor.signals)),
         })
     for r in records:
         r["monitor_share"] = monitor_time / max(wall, 1e-9)
     return records
 
 
-def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = True) -> dict:
-    """All seeds x episodes; returns {"summary": ..., "episodes": [...], "config": ...}."""
+def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = True,
+             traces: bool = False) -> dict:
+    """All seeds x episodes; returns {"summary": ..., "episodes": [...], "config": ...}.
+    With `traces`, also "traces": {"names": the spec's signals, "signals": one (T, n)
+    array per episode, in the order of "episodes"}: what the monitor saw."""
     cfg = cfg or EvalConfig()
     policy = policy_or_path if isinstance(policy_or_path, Policy) else load_policy(policy_or_path)
     task = get_task(policy.meta["task"])
@@ -257,10 +261,13 @@ def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = 
             for start in range(0, cfg.episodes, n_parallel):
                 eps = list(range(start, min(cfg.episodes, start + n_parallel)))
                 records += rollout(policy, cfg, seed, pool, eps)
+    signals = [r.pop("signals") for r in records]
     target_return, target_suffix = resolve_targets(task, policy.meta, cfg)
     out = {"config": {**asdict(cfg), "seeds": list(cfg.seeds)}, "task": task.name, "algo": policy.algo.name,
            "targets": {"return": target_return, "suffix": target_suffix},
            "summary": summarize(records), "episodes": records, "wall_s": time.perf_counter() - t0}
+    if traces:
+        out["traces"] = {"names": list(stlrob.compile(policy.meta["spec"]).signals), "signals": signals}
     return out
 
 

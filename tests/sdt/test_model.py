@@ -313,6 +313,32 @@ def test_evaluation_records_match_an_offline_recomputation(tmp_path, tiny_data):
     assert stlrob.compile(get_task("BallRun").spec).signals == ("bndry", "vel")
 
 
+def test_eval_traces_are_the_monitors_inputs(tmp_path, tiny_data, capsys):
+    """`sdt eval --traces`: every episode's signals, loadable without pickle; the spec
+    recomputed on each trace gives the robustness the results report."""
+    import stlrob
+    from sdt.cli import main
+
+    run = train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    out, traces = tmp_path / "eval.json", tmp_path / "traces.npz"
+    assert main(["eval", str(run), "--episodes", "2", "--seeds", "0,1", "--workers", "1",
+                 "--json", str(out), "--traces", str(traces)]) == 0
+    res = json.loads(out.read_text())
+    with np.load(traces, allow_pickle=False) as z:
+        tr = {k: z[k] for k in z.files}
+    spec = get_task("BallRun").spec
+    assert tuple(tr["names"]) == stlrob.compile(spec).signals == ("bndry", "vel")
+    assert [(int(s), int(e)) for s, e in zip(tr["seed"], tr["episode"])] == [
+        (r["seed"], r["episode"]) for r in res["episodes"]]
+    assert tr["lengths"].tolist() == [r["length"] for r in res["episodes"]]
+    rows = np.split(tr["signals"], np.cumsum(tr["lengths"])[:-1])
+    monitor = stlrob.compile(spec)
+    for r, trace, rho in zip(res["episodes"], rows, tr["robustness"]):
+        assert trace.shape == (r["length"], 2)
+        assert monitor.robustness(trace) == r["robustness"] == rho
+    assert "traces" not in res  # the JSON stays plain
+
+
 def test_safe_suffix_statistics_per_step():
     from types import SimpleNamespace
 
