@@ -5,7 +5,8 @@ step at which the violating ones first break it (the first t at which the body, 
 excursion beyond |x| = 6 m not recovered within 5 steps, is false: stlrob's
 `signal` of the body).  Sources: evaluation traces (`sdt eval --traces FILE.npz`) and,
 with `--data TASK`, the task's offline dataset (`--min-return R`: its episodes with
-return >= R only); `--pool`: one table for all the traces files.
+return >= R only; `--family F`: one behaviour family's); `--pool`: one table for all the
+traces files.
 
     python tools/circle_starts.py --data CarCircle --min-return 250 --pool sdt-seed*.npz
 """
@@ -47,14 +48,23 @@ def load_traces(path: Path) -> List[np.ndarray]:
         return np.split(rows, np.cumsum(z["lengths"])[:-1])
 
 
-def data_traces(task: str, preset: str, min_return: Optional[float]) -> List[np.ndarray]:
-    """The bndry trace of every episode of the task's dataset (return >= min_return)."""
+def data_traces(task: str, preset: str, min_return: Optional[float] = None,
+                family: Optional[str] = None) -> List[np.ndarray]:
+    """The bndry trace of every episode of the task's dataset (return >= min_return; of
+    one behaviour family of the collection's manifest, e.g. knobs, scripted, ppo)."""
     from sdt.data.dataset import load_dataset
 
     ds = load_dataset(task, preset)
     b, r = ds.signals["bndry"], ds.rewards
-    return [b[s:s + n] for s, n in zip(ds.episode_starts, ds.episode_lengths)
-            if min_return is None or r[s:s + n].sum() >= min_return]
+    keep = np.ones(ds.num_episodes, bool)
+    if family is not None:
+        families = [str(beh.get("family")) for beh in ds.manifest.get("behaviors", [])]
+        if family not in families or ds.episode_behavior is None:
+            msg = f"{task} {preset}: no behaviour family {family!r} (families: {', '.join(sorted(set(families)))})"
+            raise ValueError(msg)
+        keep = np.array([families[i] == family for i in ds.episode_behavior])
+    return [b[s:s + n] for s, n, k in zip(ds.episode_starts, ds.episode_lengths, keep)
+            if k and (min_return is None or r[s:s + n].sum() >= min_return)]
 
 
 def table(*traces: np.ndarray, edges: Sequence[float] = EDGES) -> List[Tuple]:
@@ -87,6 +97,7 @@ def main(argv=None) -> None:
     ap.add_argument("--data", metavar="TASK", help="also the episodes of this Circle task's dataset")
     ap.add_argument("--preset", default="default")
     ap.add_argument("--min-return", type=float, help="with --data: only episodes with at least this return")
+    ap.add_argument("--family", help="with --data: only this behaviour family's episodes (knobs, scripted, ppo, ...)")
     ap.add_argument("--pool", action="store_true", help="one table for all the traces files together")
     ap.add_argument("--edges", default=",".join(f"{e:g}" for e in EDGES), help="band edges in metres")
     args = ap.parse_args(argv)
@@ -99,8 +110,9 @@ def main(argv=None) -> None:
         if args.pool and sources:
             sources = [(f"{len(sources)} files pooled", [b for _, traces in sources for b in traces])]
         if args.data:
-            subset = "" if args.min_return is None else f", return >= {args.min_return:g}"
-            data = data_traces(args.data, args.preset, args.min_return)
+            subset = "" if args.family is None else f", {args.family}"
+            subset += "" if args.min_return is None else f", return >= {args.min_return:g}"
+            data = data_traces(args.data, args.preset, args.min_return, args.family)
             sources.append((f"{args.data} {args.preset} data{subset}", data))
         if not sources:
             msg = "give traces files or --data TASK"

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sdt.data.dataset import dataset_path, write_dataset
+from sdt_testdata import synthetic_dataset
 
 spec = importlib.util.spec_from_file_location("circle_starts", Path(__file__).parents[2] / "tools" / "circle_starts.py")
 circle_starts = importlib.util.module_from_spec(spec)
@@ -51,3 +53,20 @@ def test_refuses_traces_without_the_boundary_signal(tmp_path):
         circle_starts.load_traces(tmp_path / "t.npz")
     with pytest.raises(SystemExit):
         circle_starts.main([str(tmp_path / "t.npz")])
+
+
+def test_data_episodes_by_return_and_family(tmp_path, monkeypatch):
+    monkeypatch.setenv("SDT_DATA_DIR", str(tmp_path))
+    ds = synthetic_dataset("BallCircle", lengths=(6, 8, 5, 7), seed=3)
+    ds.rewards[:] = 0.0
+    ds.rewards[ds.episode_starts] = [10.0, 50.0, 30.0, 70.0]  # episode returns
+    ds.episode_behavior = np.array([0, 1, 1, 0])
+    ds.manifest["behaviors"] = [{"family": "knobs", "id": 0}, {"family": "ppo", "id": 1}]
+    write_dataset(ds, dataset_path("BallCircle", "synthetic"))
+    bndry = ds.signals["bndry"]
+    got = circle_starts.data_traces("BallCircle", "synthetic", min_return=30.0, family="ppo")
+    assert [len(b) for b in got] == [8, 5]  # episodes 1 and 2: ppo, returns 50 and 30
+    np.testing.assert_array_equal(got[0], bndry[6:14])
+    assert [len(b) for b in circle_starts.data_traces("BallCircle", "synthetic", min_return=40.0)] == [8, 7]
+    with pytest.raises(ValueError, match="families: knobs, ppo"):
+        circle_starts.data_traces("BallCircle", "synthetic", family="scripted")
