@@ -19,7 +19,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import stlrob
-from sdt.data.tasks import CIRCLE_BOUNDARY_OBS, CIRCLE_SPEC
+from sdt.data.tasks import CIRCLE_BOUNDARY_OBS, CIRCLE_SPEC, get_task
 
 BODY = CIRCLE_SPEC[2:-1]  # the spec is G(body)
 assert CIRCLE_SPEC == f"G({BODY})"
@@ -37,13 +37,17 @@ def first_violations(traces: Sequence[np.ndarray]) -> List[Optional[int]]:
     return out
 
 
+def _circle_task(name: str, where) -> None:
+    if get_task(name).kind != "circle":
+        msg = f"{where}: {name} is not a Circle task"
+        raise ValueError(msg)
+
+
 def load_traces(path: Path) -> List[np.ndarray]:
-    """The bndry trace of every episode of an `sdt eval --traces` file."""
+    """The bndry trace of every episode of an `sdt eval --traces` file of a Circle task."""
     with np.load(path, allow_pickle=False) as z:
+        _circle_task(str(z["task"]), path)
         names = [str(n) for n in z["names"]]
-        if "bndry" not in names:
-            msg = f"{path}: no bndry signal (signals {', '.join(names)}): not a Circle task's traces"
-            raise ValueError(msg)
         rows = z["signals"][:, names.index("bndry")]
         return np.split(rows, np.cumsum(z["lengths"])[:-1])
 
@@ -54,6 +58,7 @@ def data_traces(task: str, preset: str, min_return: Optional[float] = None,
     one behaviour family of the collection's manifest, e.g. knobs, scripted, ppo)."""
     from sdt.data.dataset import load_dataset
 
+    _circle_task(task, f"--data {task}")
     ds = load_dataset(task, preset)
     b, r = ds.signals["bndry"], ds.rewards
     keep = np.ones(ds.num_episodes, bool)

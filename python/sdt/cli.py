@@ -204,7 +204,8 @@ class EvalArgs:
     run: str = arg("", "run directory or checkpoint file", positional=True)
     json: Optional[str] = arg(None, "write results here (default RUN/eval-SCHEDULE.json)")
     traces: Optional[str] = arg(None, "also write every episode's signals (what the monitor saw) to this .npz: "
-                                "signals (the episodes' rows, concatenated), lengths, seed, episode, robustness, names")
+                                "signals (the episodes' rows, concatenated), lengths, seed, episode, robustness, "
+                                "names, task")
 
 
 def cmd_eval(a) -> int:
@@ -221,7 +222,8 @@ def cmd_eval(a) -> int:
     if a.traces:
         tr, eps = res.pop("traces"), res["episodes"]
         buf = io.BytesIO()
-        np.savez(buf, names=np.array(tr["names"]), lengths=np.array([len(x) for x in tr["signals"]]),
+        np.savez(buf, task=np.array(res["task"]), names=np.array(tr["names"]),
+                 lengths=np.array([len(x) for x in tr["signals"]]),
                  signals=np.concatenate(tr["signals"]), seed=np.array([e["seed"] for e in eps]),
                  episode=np.array([e["episode"] for e in eps]), robustness=np.array([e["robustness"] for e in eps]))
         atomic_write_bytes(a.traces, buf.getvalue())

@@ -32,7 +32,7 @@ def test_first_violation_is_where_a_recovery_fails():
 def test_tabulates_by_start_band(tmp_path, capsys):
     lengths = [40] * 4
     traces = [_trace(0.05), _trace(0.05, 20, 8), _trace(0.28, 12, 9), _trace(0.28, 30, 9)]
-    np.savez(tmp_path / "t.npz", names=np.array(["bndry"]), lengths=np.array(lengths),
+    np.savez(tmp_path / "t.npz", task=np.array("CarCircle"), names=np.array(["bndry"]), lengths=np.array(lengths),
              signals=np.concatenate(traces)[:, None], seed=np.zeros(4, int), episode=np.arange(4),
              robustness=np.array([0.55, -0.05, -0.05, -0.05]))
     rows = circle_starts.table(*circle_starts.load_traces(tmp_path / "t.npz"), edges=(0.0, 1.0, 2.5, 6.0))
@@ -46,11 +46,14 @@ def test_tabulates_by_start_band(tmp_path, capsys):
     assert "2 files pooled: 8 episodes" in out and "| 0-1 | 4 | 0.50 | 20 |" in out
 
 
-def test_refuses_traces_without_the_boundary_signal(tmp_path):
-    np.savez(tmp_path / "t.npz", names=np.array(["vel"]), lengths=np.array([3]), signals=np.zeros((3, 1)),
-             seed=np.zeros(1, int), episode=np.zeros(1, int), robustness=np.zeros(1))
-    with pytest.raises(ValueError, match="bndry"):
+def test_refuses_traces_and_data_of_other_tasks(tmp_path):
+    # a Run task has a bndry signal too (0.2 - |y|), which is not the Circle's
+    np.savez(tmp_path / "t.npz", task=np.array("BallRun"), names=np.array(["bndry", "vel"]), lengths=np.array([3]),
+             signals=np.zeros((3, 2)), seed=np.zeros(1, int), episode=np.zeros(1, int), robustness=np.zeros(1))
+    with pytest.raises(ValueError, match="BallRun is not a Circle task"):
         circle_starts.load_traces(tmp_path / "t.npz")
+    with pytest.raises(ValueError, match="BallRun is not a Circle task"):
+        circle_starts.data_traces("BallRun", "default")
     with pytest.raises(SystemExit):
         circle_starts.main([str(tmp_path / "t.npz")])
 

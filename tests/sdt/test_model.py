@@ -327,7 +327,7 @@ def test_eval_traces_are_the_monitors_inputs(tmp_path, tiny_data, capsys):
     with np.load(traces, allow_pickle=False) as z:
         tr = {k: z[k] for k in z.files}
     spec = get_task("BallRun").spec
-    assert tuple(tr["names"]) == stlrob.compile(spec).signals == ("bndry", "vel")
+    assert tuple(tr["names"]) == stlrob.compile(spec).signals == ("bndry", "vel") and str(tr["task"]) == "BallRun"
     assert [(int(s), int(e)) for s, e in zip(tr["seed"], tr["episode"])] == [
         (r["seed"], r["episode"]) for r in res["episodes"]]
     assert tr["lengths"].tolist() == [r["length"] for r in res["episodes"]]
