@@ -209,24 +209,15 @@ class EvalArgs:
 
 
 def cmd_eval(a) -> int:
-    import io
-
-    import numpy as np
-
-    from .evaluate import EvalConfig, evaluate, format_table
+    from .evaluate import EvalConfig, evaluate, format_table, save_traces
     from .io import atomic_write_bytes
 
     res = evaluate(a.run, from_args(EvalConfig, a), traces=bool(a.traces))
     run = Path(a.run)
     out = Path(a.json) if a.json else (run if run.is_dir() else run.parent) / f"eval-{a.schedule}.json"
     if a.traces:
-        tr, eps = res.pop("traces"), res["episodes"]
-        buf = io.BytesIO()
-        np.savez(buf, task=np.array(res["task"]), names=np.array(tr["names"]),
-                 lengths=np.array([len(x) for x in tr["signals"]]),
-                 signals=np.concatenate(tr["signals"]), seed=np.array([e["seed"] for e in eps]),
-                 episode=np.array([e["episode"] for e in eps]), robustness=np.array([e["robustness"] for e in eps]))
-        atomic_write_bytes(a.traces, buf.getvalue())
+        save_traces(a.traces, res)
+        del res["traces"]
     atomic_write_bytes(out, json.dumps(res, indent=2).encode())
     print(format_table([{"name": f"{res['algo']} ({res['task']})", "summary": res["summary"]}]))
     print(f"monitor share of a rollout step: {100 * res['summary']['monitor_share']:.2f}%   results: {out}")

@@ -28,7 +28,7 @@ from .data.episodes import EnvPool, EpisodeRecorder
 from .data.relabel import TARGET_SUFFIX_FLOOR
 from .data.tasks import get_task
 from .errors import CheckpointError
-from .io import load_checkpoint
+from .io import atomic_savez, load_checkpoint
 
 SCHEDULES = ("fixed", "linear", "mean", "max")
 TARGET_SOURCES = ("data", "margin", "paper")
@@ -269,6 +269,19 @@ def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = 
     if traces:
         out["traces"] = {"names": list(stlrob.compile(policy.meta["spec"]).signals), "signals": signals}
     return out
+
+
+def save_traces(path, result: dict) -> None:
+    """Write the traces of an ``evaluate(..., traces=True)`` result to ``path`` (.npz,
+    atomically; loads with ``allow_pickle=False``): ``signals`` (the episodes' rows,
+    concatenated, columns ``names``), ``lengths``, ``seed``, ``episode``, ``robustness``
+    and ``task``."""
+    tr, eps = result["traces"], result["episodes"]
+    atomic_savez(path, {
+        "task": np.array(result["task"]), "names": np.array(tr["names"]),
+        "lengths": np.array([len(x) for x in tr["signals"]]), "signals": np.concatenate(tr["signals"]),
+        "seed": np.array([e["seed"] for e in eps]), "episode": np.array([e["episode"] for e in eps]),
+        "robustness": np.array([e["robustness"] for e in eps])})
 
 
 #: Rollout seed of the periodic evaluations during training: disjoint from the seeds the

@@ -61,6 +61,17 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
         f.write(data)
 
 
+def atomic_savez(path: PathLike, arrays: dict) -> None:
+    """``np.savez`` of ``arrays`` (name -> array) to ``path`` atomically."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_torch_save(obj, path: PathLike) -> None:
     """``torch.save`` atomically."""
     import torch

@@ -25,7 +25,6 @@ is a file read.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from ..io import PathLike, atomic_write_bytes
+from ..io import PathLike, atomic_savez
 from .dataset import Dataset, data_dir
 from .tasks import RELABEL_WINDOW, get_task
 
@@ -215,9 +214,7 @@ def _save(r: Relabeled, path: Path) -> None:
     arrays = {k: getattr(r, k) for k in _STEP_FIELDS + _EPISODE_FIELDS}
     head = {k: getattr(r, k) for k in ("task", "spec", "cost_rule", "key", "reward_min", "reward_max")}
     arrays["header"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_savez(path, arrays)
 
 
 def _load(path: Path, key: str) -> Optional[Relabeled]:
