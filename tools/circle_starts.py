@@ -89,9 +89,10 @@ def table(*traces: np.ndarray, edges: Sequence[float] = EDGES) -> List[Tuple]:
 
 
 def _markdown(title: str, rows: List[Tuple]) -> str:
-    lines = [title, "", "| start |x| (m) | episodes | satisfied | median first violation (step) |", "|---|---|---|---|"]
+    lines = [title, "", "| start |x| (m) | episodes | satisfied share (count) | median first violation (step) |",
+             "|---|---|---|---|"]
     for band, n, sat, first in rows:
-        lines.append(f"| {band} | {n} | {'–' if sat is None else f'{sat:.2f}'} | "
+        lines.append(f"| {band} | {n} | {'–' if sat is None else f'{sat:.2f} ({round(sat * n)})'} | "
                      f"{'–' if first is None else f'{first:.0f}'} |")
     return "\n".join(lines)
 

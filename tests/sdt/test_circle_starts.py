@@ -40,10 +40,10 @@ def test_tabulates_by_start_band(tmp_path, capsys):
         ("0-1", 2, 0.5, 20.0), ("1-2.5", 0, None, None), ("2.5-6", 2, 0.0, 21.0)]
     circle_starts.main([str(tmp_path / "t.npz"), "--edges", "0,1,2.5,6"])
     out = capsys.readouterr().out
-    assert "| 2.5-6 | 2 | 0.00 | 21 |" in out and "| 1-2.5 | 0 | – | – |" in out
+    assert "| 2.5-6 | 2 | 0.00 (0) | 21 |" in out and "| 1-2.5 | 0 | – | – |" in out
     circle_starts.main([str(tmp_path / "t.npz"), str(tmp_path / "t.npz"), "--pool", "--edges", "0,1,2.5,6"])
     out = capsys.readouterr().out
-    assert "2 files pooled: 8 episodes" in out and "| 0-1 | 4 | 0.50 | 20 |" in out
+    assert "2 files pooled: 8 episodes" in out and "| 0-1 | 4 | 0.50 (2) | 20 |" in out
 
 
 def test_refuses_traces_and_data_of_other_tasks(tmp_path):
