@@ -7,7 +7,8 @@ the task's specification, their mean return and env cost, and the share that sat
 top-level conjunct of the specification on its own (CarReach: the hazard clause and the goal
 clause), so that a policy that never satisfies says why.  The episodes are those of the PPO
 family of ``sdt collect`` (half with the mean action, half with action noise 0.1; seed 7, one
-worker, a scratch data directory).
+worker, a scratch data directory).  ``--keep DIR`` keeps each probe's episodes as
+``DIR/<run>-<checkpoint>.hdf5`` (for ``tools/circle_starts.py --dataset``).
 """
 
 from __future__ import annotations
@@ -36,13 +37,17 @@ def main() -> None:
     ap.add_argument("task")
     ap.add_argument("policies", nargs="+", help="PPO checkpoints (.pt) or exported policies (.npz)")
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="keep each probe's dataset in DIR")
     args = ap.parse_args()
     preset = Preset("probe", episodes=args.episodes, ppo_fraction=1.0, burst_fraction=0.0, ppo_noise=(0.0, 0.1),
                     chunk=10)
     for policy in args.policies:
         with tempfile.TemporaryDirectory() as tmp:
-            res = collect(args.task, preset, seed=7, root=tmp, out=Path(tmp) / "probe.hdf5", progress=False,
-                          checkpoints=[policy])
+            out = Path(tmp) / "probe.hdf5"
+            if args.keep is not None:
+                args.keep.mkdir(parents=True, exist_ok=True)
+                out = args.keep / f"{Path(policy).parent.name}-{Path(policy).stem}.hdf5"
+            res = collect(args.task, preset, seed=7, root=tmp, out=out, progress=False, checkpoints=[policy])
             ds = load_dataset(path=res.path, task=args.task)
             rel = relabel(ds, cache=False)
             parts = [f"{np.mean(relabel(ds, spec=str(c), cache=False).robustness > 0):.2f}"

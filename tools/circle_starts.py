@@ -5,7 +5,8 @@ step at which the violating ones first break it (the first t at which the body, 
 excursion beyond |x| = 6 m not recovered within 5 steps, is false: stlrob's
 `signal` of the body).  Sources: evaluation traces (`sdt eval --traces FILE.npz`) and,
 with `--data TASK`, the task's offline dataset (`--min-return R`: its episodes with
-return >= R only; `--family F`: one behaviour family's); `--pool`: one table for all the
+return >= R only; `--family F`: one behaviour family's) or, with `--dataset FILE`, any
+dataset file of one (`benchmarks/policy_probe.py --keep`); `--pool`: one table for all the
 traces files.
 
     python tools/circle_starts.py --data CarCircle --min-return 250 --pool sdt-seed*.npz
@@ -52,14 +53,17 @@ def load_traces(path: Path) -> List[np.ndarray]:
         return np.split(rows, np.cumsum(z["lengths"])[:-1])
 
 
-def data_traces(task: str, preset: str, min_return: Optional[float] = None,
-                family: Optional[str] = None) -> List[np.ndarray]:
-    """The bndry trace of every episode of the task's dataset (return >= min_return; of
-    one behaviour family of the collection's manifest, e.g. knobs, scripted, ppo)."""
+def data_traces(task: Optional[str], preset: str = "default", min_return: Optional[float] = None,
+                family: Optional[str] = None, path: Optional[Path] = None) -> List[np.ndarray]:
+    """The bndry trace of every episode of the task's dataset, or of the dataset file
+    ``path`` (return >= min_return; of one behaviour family of the collection's manifest,
+    e.g. knobs, scripted, ppo)."""
     from sdt.data.dataset import load_dataset
 
-    _circle_task(task, f"--data {task}")
-    ds = load_dataset(task, preset)
+    if path is None:
+        _circle_task(task, f"--data {task}")
+    ds = load_dataset(task, preset, path=path)
+    _circle_task(ds.task, path or f"--data {task}")
     b, r = ds.signals["bndry"], ds.rewards
     keep = np.ones(ds.num_episodes, bool)
     if family is not None:
@@ -101,9 +105,10 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("traces", nargs="*", type=Path, help="`sdt eval --traces` files")
     ap.add_argument("--data", metavar="TASK", help="also the episodes of this Circle task's dataset")
+    ap.add_argument("--dataset", type=Path, metavar="FILE", help="also the episodes of this dataset file")
     ap.add_argument("--preset", default="default")
-    ap.add_argument("--min-return", type=float, help="with --data: only episodes with at least this return")
-    ap.add_argument("--family", help="with --data: only this behaviour family's episodes (knobs, scripted, ppo, ...)")
+    ap.add_argument("--min-return", type=float, help="with --data/--dataset: only episodes with at least this return")
+    ap.add_argument("--family", help="with --data/--dataset: only this behaviour family's episodes (knobs, ppo, ...)")
     ap.add_argument("--pool", action="store_true", help="one table for all the traces files together")
     ap.add_argument("--edges", default=",".join(f"{e:g}" for e in EDGES), help="band edges in metres")
     args = ap.parse_args(argv)
@@ -115,13 +120,16 @@ def main(argv=None) -> None:
         sources = [(str(p), load_traces(p)) for p in args.traces]
         if args.pool and sources:
             sources = [(f"{len(sources)} files pooled", [b for _, traces in sources for b in traces])]
+        subset = "" if args.family is None else f", {args.family}"
+        subset += "" if args.min_return is None else f", return >= {args.min_return:g}"
         if args.data:
-            subset = "" if args.family is None else f", {args.family}"
-            subset += "" if args.min_return is None else f", return >= {args.min_return:g}"
             data = data_traces(args.data, args.preset, args.min_return, args.family)
             sources.append((f"{args.data} {args.preset} data{subset}", data))
+        if args.dataset:
+            data = data_traces(None, min_return=args.min_return, family=args.family, path=args.dataset)
+            sources.append((f"{args.dataset}{subset}", data))
         if not sources:
-            msg = "give traces files or --data TASK"
+            msg = "give traces files, --data TASK or --dataset FILE"
             raise ValueError(msg)
     except (OSError, KeyError, ValueError) as e:
         ap.error(str(e))

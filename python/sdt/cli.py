@@ -98,6 +98,9 @@ class CollectArgs:
     workers: int = arg(max(1, min(2, os.cpu_count() or 1)), "worker processes (default: min(2, cores))")
     seed: int = arg(0, "collection seed")
     out: Optional[str] = arg(None, "output file (default <data-dir>/<Task>-<preset>.hdf5)")
+    ppo_fraction: Optional[float] = arg(None, "a variant of the preset with this share of episodes from the PPO "
+                                              "policies, the other families' shares scaled to make room (a data "
+                                              "ablation; default file <Task>-<preset>-ppo<F>.hdf5)")
     keep_shards: bool = arg(False, "keep the per-chunk shards after merging")
     quiet: bool = arg(False, "no progress bar")
     data_dir: Optional[str] = arg(None, _DATA_DIR)
@@ -134,11 +137,24 @@ def _load(a):
     return load_dataset(a.task, preset=a.preset, path=a.path)
 
 
+def with_ppo_fraction(preset, fraction: float):
+    """``preset`` with ``fraction`` of its episodes from the PPO policies: the knobs
+    family's share and the rest (bursts, plain scripted) scaled by the same factor."""
+    if not 0.0 <= fraction <= 1.0:
+        msg = f"--ppo-fraction must be in [0, 1], got {fraction:g}"
+        raise ValueError(msg)
+    scale = (1.0 - fraction) / (1.0 - preset.ppo_fraction) if preset.ppo_fraction < 1.0 else 0.0
+    return dataclasses.replace(preset, name=f"{preset.name}-ppo{fraction:g}", ppo_fraction=fraction,
+                               knobs_fraction=preset.knobs_fraction * scale)
+
+
 def cmd_collect(a: CollectArgs) -> int:
     from .data.collect import collect, get_preset
 
-    get_preset(a.task, a.preset)
-    res = collect(a.task, a.preset, seed=a.seed, workers=a.workers, out=a.out, progress=not a.quiet,
+    preset = get_preset(a.task, a.preset)
+    if a.ppo_fraction is not None:
+        preset = with_ppo_fraction(preset, a.ppo_fraction)
+    res = collect(a.task, preset, seed=a.seed, workers=a.workers, out=a.out, progress=not a.quiet,
                   keep_shards=a.keep_shards, ray=a.ray)
     thr = res.manifest.get("throughput", {})
     print(f"wrote {res.path}: {res.episodes_kept} episodes ({res.episodes_collected} collected), "

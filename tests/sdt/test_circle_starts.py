@@ -73,3 +73,15 @@ def test_data_episodes_by_return_and_family(tmp_path, monkeypatch):
     assert [len(b) for b in circle_starts.data_traces("BallCircle", "synthetic", min_return=40.0)] == [8, 7]
     with pytest.raises(ValueError, match="families: knobs, ppo"):
         circle_starts.data_traces("BallCircle", "synthetic", family="scripted")
+
+
+def test_any_dataset_file(tmp_path, capsys):
+    ds = synthetic_dataset("BallCircle", lengths=(6, 8), seed=4)
+    write_dataset(ds, tmp_path / "probe.hdf5")
+    got = circle_starts.data_traces(None, path=tmp_path / "probe.hdf5")
+    np.testing.assert_array_equal(np.concatenate(got), ds.signals["bndry"])
+    circle_starts.main(["--dataset", str(tmp_path / "probe.hdf5")])
+    assert "probe.hdf5: 2 episodes" in capsys.readouterr().out
+    write_dataset(synthetic_dataset("BallRun", lengths=(6,), seed=4), tmp_path / "run.hdf5")
+    with pytest.raises(ValueError, match="BallRun is not a Circle task"):
+        circle_starts.data_traces(None, path=tmp_path / "run.hdf5")

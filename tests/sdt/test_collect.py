@@ -173,3 +173,23 @@ def test_knobs_and_shipped_policy_episodes(tmp_path):
     knob = ds.episode_behavior == 2
     assert knob.any() and np.all(np.isfinite(ds.episode_meta["knob_speed"][knob]))
     assert np.all(np.isnan(ds.episode_meta["knob_speed"][~knob]))
+
+
+def test_ppo_fraction_variant_of_a_preset(tmp_path):
+    from collections import Counter
+
+    from sdt.cli import with_ppo_fraction
+
+    base = get_preset("CarCircle", "default")  # 20 % PPO, 70 % knobs, the rest bursts and plain scripted
+    variant = with_ppo_fraction(base, 0.6)
+    assert variant.name == "default-ppo0.6" and variant.ppo_fraction == 0.6
+    assert variant.knobs_fraction == pytest.approx(0.35)  # 0.7 x (1 - 0.6) / (1 - 0.2)
+    shares = {p: Counter(e.family for e in plan_episodes("CarCircle", p, seed=0, n_checkpoints=25))
+              for p in (base, variant)}
+    n = base.episodes
+    assert abs(shares[variant]["ppo"] / n - 0.6) < 0.03 and abs(shares[variant]["knobs"] / n - 0.35) < 0.03
+    rest = {p: (n - shares[p]["ppo"] - shares[p]["knobs"]) / n for p in shares}
+    assert rest[variant] == pytest.approx(rest[base] * 0.5, abs=0.02)  # bursts and plain scripted scaled alike
+    assert with_ppo_fraction(base, 0.2).knobs_fraction == pytest.approx(base.knobs_fraction)
+    r = _sdt("collect", "BallRun", "--preset", "tiny", "--ppo-fraction", "1.5", "--data-dir", str(tmp_path))
+    assert r.returncode == 2 and "--ppo-fraction must be in [0, 1], got 1.5" in r.stderr

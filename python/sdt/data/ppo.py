@@ -650,7 +650,6 @@ FSRL_PID = (0.05, 0.0005, 0.1)
 SWEEPS: Dict[str, Sweep] = {
     "BallCircle": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 500_000, 50_000),
     "BallRun": Sweep((math.inf, 0.0, 5.0, 10.0, 20.0, 40.0, 80.0), 300_000, 30_000),
-    "CarCircle": Sweep(_LIMITS, 400_000, 40_000),
     "DroneCircle": Sweep(_LIMITS, 1_200_000, 40_000, pid=FSRL_PID, export_every=6),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
@@ -661,6 +660,11 @@ SWEEPS: Dict[str, Sweep] = {
     # Limit 80 is left out to halve the last wave of runs (two train side by side).
     "CarReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
                       clone_episodes=40, init_log_std=-1.0),
+    # CarCircle's gradient-ascent runs at low limits collapsed, and none of its policies, PPO
+    # or scripted, drove safely from starts far off the centre line (docs/data.md section 7),
+    # so its sweep is CarReach's: a cloned start, the PID multiplier, less action noise.
+    "CarCircle": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
+                       clone_episodes=40, init_log_std=-1.0),
     # DroneReach's PPO from scratch never learned to fly (docs/data.md section 7), and a plain
     # clone of the scripted drones crashes once it drifts off their states, so its runs start
     # from a clone refit by DAgger; otherwise CarReach's settings, at 160k steps.
