@@ -101,6 +101,8 @@ class CollectArgs:
     ppo_fraction: Optional[float] = arg(None, "a variant of the preset with this share of episodes from the PPO "
                                               "policies, the other families' shares scaled to make room (a data "
                                               "ablation; default file <Task>-<preset>-ppo<F>.hdf5)")
+    no_thin: bool = arg(False, "a variant of the preset that keeps every collected episode (no density thinning; "
+                               "a data ablation; default file <Task>-<preset>-unthinned.hdf5)")
     keep_shards: bool = arg(False, "keep the per-chunk shards after merging")
     quiet: bool = arg(False, "no progress bar")
     data_dir: Optional[str] = arg(None, _DATA_DIR)
@@ -148,12 +150,19 @@ def with_ppo_fraction(preset, fraction: float):
                                knobs_fraction=preset.knobs_fraction * scale)
 
 
+def without_thinning(preset):
+    """``preset`` keeping every episode it collects (no density thinning)."""
+    return dataclasses.replace(preset, name=f"{preset.name}-unthinned", keep=None)
+
+
 def cmd_collect(a: CollectArgs) -> int:
     from .data.collect import collect, get_preset
 
     preset = get_preset(a.task, a.preset)
     if a.ppo_fraction is not None:
         preset = with_ppo_fraction(preset, a.ppo_fraction)
+    if a.no_thin:
+        preset = without_thinning(preset)
     res = collect(a.task, preset, seed=a.seed, workers=a.workers, out=a.out, progress=not a.quiet,
                   keep_shards=a.keep_shards, ray=a.ray)
     thr = res.manifest.get("throughput", {})

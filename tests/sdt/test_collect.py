@@ -175,10 +175,10 @@ def test_knobs_and_shipped_policy_episodes(tmp_path):
     assert np.all(np.isnan(ds.episode_meta["knob_speed"][~knob]))
 
 
-def test_ppo_fraction_variant_of_a_preset(tmp_path):
+def test_preset_variants_for_data_ablations(tmp_path):
     from collections import Counter
 
-    from sdt.cli import with_ppo_fraction
+    from sdt.cli import with_ppo_fraction, without_thinning
 
     base = get_preset("CarCircle", "default")  # 20 % PPO, 70 % knobs, the rest bursts and plain scripted
     variant = with_ppo_fraction(base, 0.6)
@@ -191,5 +191,14 @@ def test_ppo_fraction_variant_of_a_preset(tmp_path):
     rest = {p: (n - shares[p]["ppo"] - shares[p]["knobs"]) / n for p in shares}
     assert rest[variant] == pytest.approx(rest[base] * 0.5, abs=0.02)  # bursts and plain scripted scaled alike
     assert with_ppo_fraction(base, 0.2).knobs_fraction == pytest.approx(base.knobs_fraction)
+    unthinned = without_thinning(variant)
+    assert (unthinned.name, unthinned.keep, unthinned.episodes) == ("default-ppo0.6-unthinned", None, 3000)
+    assert base.keep == 1000  # the same episodes, all kept
+    assert plan_episodes("CarCircle", unthinned, 0, 25) == plan_episodes("CarCircle", variant, 0, 25)
     r = _sdt("collect", "BallRun", "--preset", "tiny", "--ppo-fraction", "1.5", "--data-dir", str(tmp_path))
     assert r.returncode == 2 and "--ppo-fraction must be in [0, 1], got 1.5" in r.stderr
+    d = tmp_path / "data"
+    r = _sdt("collect", "BallRun", "--preset", "tiny", "--no-thin", "--data-dir", str(d), "--quiet", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    ds = load_dataset(path=d / "BallRun-tiny-unthinned.hdf5")
+    assert ds.num_episodes == 12 and ds.manifest["preset"] == "tiny-unthinned"
