@@ -261,10 +261,11 @@ class AlignArgs:
 
 
 def cmd_align(a: AlignArgs) -> int:
-    from .experiments.alignment import alignment_sweep
+    from .experiments.alignment import alignment_sweep, grid_table
 
     res = alignment_sweep(a.run, suffixes=a.suffixes, returns=a.returns, episodes=a.episodes, seeds=a.seeds,
                           workers=a.workers, out=a.out)
+    print(f"{res['algo']} on {res['task']}: rate / achieved return / achieved robustness\n{grid_table(res)}")
     print(f"wrote {res['png']} and {res['json']}")
     return 0
 

@@ -339,6 +339,28 @@ def test_eval_traces_are_the_monitors_inputs(tmp_path, tiny_data, capsys):
     assert "traces" not in res  # the JSON stays plain
 
 
+def test_align_prints_the_grid_its_rollouts_give(tmp_path, tiny_data, capsys):
+    """`sdt align`: every grid point is an evaluation at that target pair (the same
+    episodes `sdt eval` rolls out for the seed), and the printed table places each at its
+    target return and suffix."""
+    from sdt.cli import main
+
+    run = train(_tiny_cfg(tmp_path, steps=2), data=tiny_data, progress=False)
+    assert main(["align", str(run), "--suffixes", "0.3,-0.2", "--returns", "50,10", "--episodes", "1",
+                 "--seeds", "0", "--workers", "1", "--out", str(tmp_path / "al")]) == 0
+    cells = json.loads((tmp_path / "al" / "alignment.json").read_text())["cells"]
+    assert [(c["target_return"], c["target_suffix"]) for c in cells] == [(50, 0.3), (50, -0.2), (10, 0.3), (10, -0.2)]
+    table = capsys.readouterr().out.splitlines()
+    assert table[1] == "| target return | suffix -0.2 | suffix 0.3 |"
+    for c in cells:
+        s = evaluate(run, EvalConfig(episodes=1, seeds=(0,), workers=1, target_return=c["target_return"],
+                                     target_suffix=c["target_suffix"]))["summary"]
+        assert s["return"] == c["summary"]["return"] and s["robustness"] == c["summary"]["robustness"]
+        row = next(line for line in table if line.startswith(f"| {c['target_return']:g} |")).split(" | ")
+        col = 1 if c["target_suffix"] < 0 else 2
+        assert row[col].strip(" |") == f"{s['rate']:.2f} / {s['return']:.0f} / {s['robustness']:+.3f}"
+
+
 def test_safe_suffix_statistics_per_step():
     from types import SimpleNamespace
 

@@ -58,6 +58,20 @@ def alignment_sweep(run, suffixes: Optional[Sequence[float]] = None, returns: Op
     return result
 
 
+def grid_table(result: dict) -> str:
+    """The sweep as a markdown table: a row per target return, a column per target suffix,
+    each cell "rate / achieved return / achieved robustness" (the episodes' means)."""
+    suffixes = sorted({c["target_suffix"] for c in result["cells"]})
+    by_pair = {(c["target_return"], c["target_suffix"]): c["summary"] for c in result["cells"]}
+    lines = ["| target return | " + " | ".join(f"suffix {S:g}" for S in suffixes) + " |",
+             "|---|" + "---|" * len(suffixes)]
+    for R in sorted({c["target_return"] for c in result["cells"]}):
+        row = [by_pair.get((R, S)) for S in suffixes]
+        lines.append(f"| {R:g} | " + " | ".join(
+            "–" if s is None else f"{s['rate']:.2f} / {s['return']:.0f} / {s['robustness']:+.3f}" for s in row) + " |")
+    return "\n".join(lines)
+
+
 def plot(result: dict, path: Path) -> Path:
     import matplotlib
 
