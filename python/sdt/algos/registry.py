@@ -40,6 +40,8 @@ ALGOS: Dict[str, Algo] = {a.name: a for a in [
     Algo("sdt-no-prefix", "transformer", ("suffix", "rtg"), weighted=True, about="SDT without the prefix token"),
     Algo("sdt-no-suffix", "transformer", ("prefix", "rtg"), weighted=True, about="SDT without the suffix token"),
     Algo("sdt-no-both", "transformer", ("rtg",), weighted=True, about="SDT without prefix and suffix tokens"),
+    Algo("sdt-mse", "transformer", ("suffix", "prefix", "rtg"), stochastic=False, weighted=True,
+         about="SDT with a deterministic MSE head instead of Eq. 4 (an ablation of the policy head)"),
     Algo("bc-safe", "mlp", (), stochastic=False, safe_only=True, about="behaviour cloning of satisfying episodes"),
     # Conditioned baselines (paper Section 5, Tables 1-2).
     Algo("cdt", "transformer", ("rtg", "ctg"), about="CDT: return- and cost-to-go of the relabeled cost"),

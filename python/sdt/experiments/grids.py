@@ -68,6 +68,13 @@ def grid_ablation_suffix(seeds):
                   evaluation=lambda m, t: [("schedule", m.split("(")[1].rstrip(")"))])
 
 
+def grid_ablation_head(seeds):
+    """SDT's policy head: the paper's tanh-Gaussian with entropy (Eq. 4) against a
+    deterministic head trained by MSE, same tokens and sampling; the `sdt` cells are
+    table2's runs."""
+    return _cells(ALL_TASKS, ("sdt", "sdt-mse"), seeds)
+
+
 def grid_dt_reward_prefix(seeds):
     """Paper Appendix C (there on D4RL MuJoCo, which cannot be fetched here): DT with and
     without a reward-prefix token, on our tasks."""
@@ -93,6 +100,7 @@ GRIDS: Dict[str, Callable] = {
     "table2-margin": grid_table2_margin,
     "ablation-tokens": grid_ablation_tokens,
     "ablation-suffix": grid_ablation_suffix,
+    "ablation-head": grid_ablation_head,
     "predicate-scaling": grid_predicate_scaling,
     "dt-reward-prefix": grid_dt_reward_prefix,
 }
