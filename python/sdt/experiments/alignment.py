@@ -66,9 +66,9 @@ def grid_table(result: dict) -> str:
     lines = ["| target return | " + " | ".join(f"suffix {S:g}" for S in suffixes) + " |",
              "|---|" + "---|" * len(suffixes)]
     for R in sorted({c["target_return"] for c in result["cells"]}):
-        row = [by_pair.get((R, S)) for S in suffixes]
+        row = [by_pair[(R, S)] for S in suffixes]  # the sweep is a full grid
         lines.append(f"| {R:g} | " + " | ".join(
-            "–" if s is None else f"{s['rate']:.2f} / {s['return']:.0f} / {s['robustness']:+.3f}" for s in row) + " |")
+            f"{s['rate']:.2f} / {s['return']:.0f} / {s['robustness']:+.3f}" for s in row) + " |")
     return "\n".join(lines)
 
 
