@@ -31,7 +31,7 @@ def test_grids_cover_the_paper():
     assert {c.run_name() for c in suffix.cells} <= {c.run_name() for c in t2.cells}  # same SDT runs
     head = runner.make_plan("ablation-head")
     assert {c.task for c in head.cells} == set(grids.ALL_TASKS) and {c.method for c in head.cells} == {"sdt", "sdt-mse"}
-    assert {c.run_name() for c in head.cells if c.method == "sdt"} <= {c.run_name() for c in t2.cells}
+    assert {c.run_name() for c in head.cells} <= {c.run_name() for c in t2.cells}  # both heads are table2 rows
     scaling = runner.make_plan("predicate-scaling")
     assert len({c.run_name() for c in scaling.cells}) == 3 * 3 * 5
 

@@ -9,8 +9,8 @@ RUN_TASKS = ("AntRun", "BallRun", "DroneRun")
 CIRCLE_TASKS = ("BallCircle", "CarCircle", "DroneCircle")
 REACH_TASKS = ("BallReach", "CarReach", "DroneReach")
 ALL_TASKS = RUN_TASKS + CIRCLE_TASKS + REACH_TASKS
-COST_FREE = ("sdt", "rvs-rrho", "bc-safe")  # methods that do not need a cost (Reach)
-TABLE2_METHODS = ("sdt", "rvs-rrho", "cdt", "rvs-rc", "bc-safe", "bcq-lag", "bear-lag", "cpq", "coptidice")
+COST_FREE = ("sdt", "sdt-mse", "rvs-rrho", "bc-safe")  # methods that do not need a cost (Reach)
+TABLE2_METHODS = ("sdt", "sdt-mse", "rvs-rrho", "cdt", "rvs-rc", "bc-safe", "bcq-lag", "bear-lag", "cpq", "coptidice")
 
 @dataclass(frozen=True)
 class Cell:
@@ -70,8 +70,7 @@ def grid_ablation_suffix(seeds):
 
 def grid_ablation_head(seeds):
     """SDT's policy head: the paper's tanh-Gaussian with entropy (Eq. 4) against a
-    deterministic head trained by MSE, same tokens and sampling; the `sdt` cells are
-    table2's runs."""
+    deterministic head trained by MSE, same tokens and sampling; both are table2's runs."""
     return _cells(ALL_TASKS, ("sdt", "sdt-mse"), seeds)
 
 
