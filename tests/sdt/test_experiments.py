@@ -63,6 +63,24 @@ def test_mark_safe_follows_the_paper():
     assert report.mark_safe(perfect) == ({"a"}, "a")  # nothing beats a perfect BC-safe: ties count
 
 
+def test_goal_counts_each_sdt_head_against_the_baselines_alone():
+    def r(rate, reward):
+        return {"rate": rate, "reward": reward}
+
+    stats = {("AntRun", "bc-safe"): r(0.8, 0.3), ("AntRun", "cdt"): r(0.2, 0.9),
+             ("AntRun", "sdt"): r(1.0, 0.95), ("AntRun", "sdt-mse"): r(0.97, 0.9),
+             ("BallCircle", "bc-safe"): r(0.6, 0.6), ("BallCircle", "cdt"): r(0.7, 0.8),
+             ("BallCircle", "sdt"): r(0.5, 0.9), ("BallCircle", "sdt-mse"): r(0.9, 0.5),
+             ("BallReach", "sdt-mse"): r(1.0, 1.0)}  # no BC-safe: not counted
+    lines = report.goal_lines(stats)
+    assert "| AntRun | 0.97 | 1.00 | **sdt** | 0.97 | **sdt-mse** |" in lines  # Eq. 4's row left out
+    assert "| BallCircle | 0.86 | 0.50 | cdt | 0.90 | cdt |" in lines
+    assert not any(line.startswith("| BallReach") for line in lines)
+    assert "* sdt as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 1 of 2." in lines
+    assert "* sdt-mse as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 2 of 2." in lines
+    assert report.goal_lines({("AntRun", "bc-safe"): r(0.8, 0.3)}) == []
+
+
 def test_family_average_covers_only_the_tasks_run():
     one = {"reward": 1.0, "cost": 0.0, "rate": 1.0}
     stats = {("AntRun", "sdt"): one, ("BallRun", "sdt"): dict(one, reward=0.0), ("AntRun", "cdt"): one}
@@ -166,5 +184,9 @@ def test_table2_reports_show_sdts_episodes_in_the_data(data_dir, monkeypatch):
     text = report.report(plan).read_text()
     assert "## SDT's episodes in the data" in text and "(BallRun-episodes.png)" in text
     assert (plan.out / "BallRun-episodes.png").stat().st_size > 1000
-    monkeypatch.setenv("SDT_DATA_DIR", str(data_dir / "elsewhere"))  # no data here: no figure, still a report
+    monkeypatch.setenv("SDT_DATA_DIR", str(data_dir / "elsewhere"))  # no data here: the earlier figure stays
+    drawn = (plan.out / "BallRun-episodes.png").read_bytes()
+    assert "(BallRun-episodes.png)" in report.report(plan).read_text()
+    assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn
+    (plan.out / "BallRun-episodes.png").unlink()  # neither data nor figure: no figure, still a report
     assert "SDT's episodes" not in report.report(plan).read_text()

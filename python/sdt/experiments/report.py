@@ -73,6 +73,43 @@ def mark_safe(rows: Dict[str, dict]) -> Tuple[set, Optional[str]]:
     return safe, best
 
 
+SDT_HEADS = ("sdt", "sdt-mse")  # table2's SDT rows: the paper's Eq. 4 head, the MSE head
+
+
+def goal_lines(stats: Dict[Tuple[str, str], dict]) -> List[str]:
+    """Issue 11's goal, once per SDT head: per task SDT's rate against the paper's SDT
+    rate averaged over the task's family, and the best safe agent when that head is the
+    SDT (the other head's row left out, so one SDT competes with the baselines)."""
+    heads = [h for h in SDT_HEADS if any(m == h for _, m in stats)]
+    if not heads:
+        return []
+    lines = ["## The goal (issue 11)", "",
+             "| task | goal rate | " + " | ".join(f"{h} rate | best safe agent ({h} as SDT)" for h in heads) + " |",
+             "|---|---|" + "---|---|" * len(heads)]
+    met = {h: [0, 0, 0] for h in heads}  # best safe agent, rate goal met, tasks counted
+    for tasks in TASK_FAMILIES.values():
+        goal = round(float(np.mean([PAPER_TABLE4[t]["sdt"][2] for t in tasks])), 2)
+        for task in tasks:
+            others = {m: r for (t, m), r in stats.items() if t == task and m not in SDT_HEADS}
+            cells = []
+            for h in heads:
+                r = stats.get((task, h))
+                if r is None or "bc-safe" not in others:
+                    cells += ["–", "–"]
+                    continue
+                best = mark_safe({h: r, **others})[1]
+                met[h][0] += best == h
+                met[h][1] += r["rate"] >= goal
+                met[h][2] += 1
+                cells += [f"{r['rate']:.2f}", f"**{best}**" if best == h else (best or "none")]
+            if any(c != "–" for c in cells):
+                lines.append(f"| {task} | {goal:.2f} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for h, (best, rate, n) in met.items():
+        lines.append(f"* {h} as SDT: the best safe agent on {best} of {n} tasks; the rate goal met on {rate} of {n}.")
+    return lines + [""]
+
+
 def _cell_text(r: dict) -> str:
     return " | ".join(f"{r[k]:.2f} ± {r[f'{k}_std']:.2f}" for k in ("reward", "cost", "rate"))
 
@@ -125,6 +162,7 @@ def report(plan: Plan) -> Path:
     if plan.name == "predicate-scaling":
         lines += ["## Table 3 (Run tasks)", "", predicate_scaling_table(plan), ""]
     if plan.name.startswith("table2"):
+        lines += goal_lines(stats)
         lines += _episode_figures(plan, results)
     png = _bar_plot(stats, order, plan.out / "summary.png", plan.name)
     if png:
@@ -170,7 +208,8 @@ def _bar_plot(stats, order, path: Path, title: str) -> Optional[Path]:
 def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
     """Per task with SDT cells: where SDT's evaluation episodes land among the training
     data's episodes (return against robustness, as Figure 5's right panel), with both
-    target pairs of the data; tasks whose data are not on this machine are left out."""
+    target pairs of the data; where the task's data are not on this machine, the figure a
+    report drew earlier (where they were) is kept, and without one the task is left out."""
     from ..data.dataset import load_dataset
     from ..data.relabel import relabel
 
@@ -178,13 +217,14 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
     lines = []
     for task in ALL_TASKS:
         cells = [r for r in results if r["cell"]["task"] == task and r["cell"]["algo"] == "sdt"]
+        png = plan.out / f"{task}-episodes.png"
         if not cells:
             continue
         try:
-            rel = relabel(load_dataset(task, preset=preset))
+            episodes_figure(task, relabel(load_dataset(task, preset=preset)), cells, png, plan.name)
         except FileNotFoundError:
-            continue
-        png = episodes_figure(task, rel, cells, plan.out / f"{task}-episodes.png", plan.name)
+            if not png.is_file():
+                continue
         lines += [f"![{task}: SDT's episodes in the data]({png.name})", ""]
     return ["## SDT's episodes in the data", "",
             "Each evaluation episode of SDT (return, robustness) over the training data's episodes, with the "
