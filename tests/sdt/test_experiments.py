@@ -73,8 +73,8 @@ def test_goal_counts_each_sdt_head_against_the_baselines_alone():
              ("BallCircle", "sdt"): r(0.5, 0.9), ("BallCircle", "sdt-mse"): r(0.9, 0.5),
              ("BallReach", "sdt-mse"): r(1.0, 1.0)}  # no BC-safe: not counted
     lines = report.goal_lines(stats)
-    assert "| AntRun | 0.97 | 1.00 | **sdt** | 0.97 | **sdt-mse** |" in lines  # Eq. 4's row left out
-    assert "| BallCircle | 0.86 | 0.50 | cdt | 0.90 | cdt |" in lines
+    assert "| AntRun | 0.97 | 1.000 | **sdt** | 0.970 | **sdt-mse** |" in lines  # Eq. 4's row left out
+    assert "| BallCircle | 0.86 | 0.500 | cdt | 0.900 | cdt |" in lines
     assert not any(line.startswith("| BallReach") for line in lines)
     assert "* sdt as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 1 of 2." in lines
     assert "* sdt-mse as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 2 of 2." in lines

@@ -101,7 +101,7 @@ def goal_lines(stats: Dict[Tuple[str, str], dict]) -> List[str]:
                 met[h][0] += best == h
                 met[h][1] += r["rate"] >= goal
                 met[h][2] += 1
-                cells += [f"{r['rate']:.2f}", f"**{best}**" if best == h else (best or "none")]
+                cells += [f"{r['rate']:.3f}", f"**{best}**" if best == h else (best or "none")]  # 0.967 < 0.97
             if any(c != "–" for c in cells):
                 lines.append(f"| {task} | {goal:.2f} | " + " | ".join(cells) + " |")
     lines.append("")
