@@ -217,9 +217,9 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
     lines = []
     for task in ALL_TASKS:
         cells = [r for r in results if r["cell"]["task"] == task and r["cell"]["algo"] == "sdt"]
-        png = plan.out / f"{task}-episodes.png"
         if not cells:
             continue
+        png = plan.out / f"{task}-episodes.png"
         try:
             episodes_figure(task, relabel(load_dataset(task, preset=preset)), cells, png, plan.name)
         except FileNotFoundError:
