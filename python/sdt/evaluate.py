@@ -265,6 +265,7 @@ def evaluate(policy_or_path, cfg: Optional[EvalConfig] = None, progress: bool = 
     target_return, target_suffix = resolve_targets(task, policy.meta, cfg)
     out = {"config": {**asdict(cfg), "seeds": list(cfg.seeds)}, "task": task.name, "algo": policy.algo.name,
            "targets": {"return": target_return, "suffix": target_suffix},
+           "data_fingerprint": policy.meta["dataset"].get("fingerprint"),  # None: trained before it was kept
            "summary": summarize(records), "episodes": records, "wall_s": time.perf_counter() - t0}
     if traces:
         out["traces"] = {"names": list(stlrob.compile(policy.meta["spec"]).signals), "signals": signals}

@@ -56,6 +56,18 @@ def test_round_trip(tmp_path, task):
     np.testing.assert_allclose(back.episode_returns[1], ds.rewards[4:13].sum(dtype=np.float64))
 
 
+def test_fingerprint_names_the_data_not_the_file(tmp_path):
+    ds = synthetic_dataset("BallRun", lengths=(4, 9, 3), seed=1)
+    fp = ds.fingerprint()
+    assert len(fp) == 16 and int(fp, 16) >= 0
+    a = load_dataset(path=write_dataset(ds, tmp_path / "a.hdf5", {"extra": 1}))
+    b = load_dataset(path=write_dataset(ds, tmp_path / "b.hdf5"))
+    assert a.fingerprint() == b.fingerprint() == fp  # path and manifest do not enter it
+    assert ds.select_episodes([0, 2]).fingerprint() != fp
+    ds.rewards[5] += 1e-3
+    assert ds.fingerprint() != fp
+
+
 def test_missing_dataset_says_how_to_make_it(tmp_path):
     with pytest.raises(FileNotFoundError, match="sdt collect BallRun --preset small"):
         load_dataset("BallRun", "small", root=tmp_path)

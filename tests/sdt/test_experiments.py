@@ -8,7 +8,7 @@ import time
 
 import pytest
 from sdt.cli import main
-from sdt.data.dataset import dataset_path, write_dataset
+from sdt.data.dataset import dataset_path, load_dataset, write_dataset
 from sdt.experiments import grids, report, runner
 from sdt_testdata import synthetic_dataset
 
@@ -79,6 +79,18 @@ def test_goal_counts_each_sdt_head_against_the_baselines_alone():
     assert "* sdt as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 1 of 2." in lines
     assert "* sdt-mse as SDT: the best safe agent on 1 of 2 tasks; the rate goal met on 2 of 2." in lines
     assert report.goal_lines({("AntRun", "bc-safe"): r(0.8, 0.3)}) == []
+
+
+def test_data_lines_flag_a_task_trained_on_two_builds():
+    def cell(task, fp):
+        return {"cell": {"task": task}, "data_fingerprint": fp}
+
+    lines = report.data_lines([cell("BallRun", "aaaa"), cell("BallRun", "aaaa"), cell("BallRun", None),
+                               cell("AntRun", "bbbb"), cell("AntRun", "cccc"), cell("DroneRun", None)])
+    assert "| AntRun | `bbbb` (1), `cccc` (1) | **mixed: the rows do not compare** |" in lines
+    assert "| BallRun | `aaaa` (2), not recorded (1) | |" in lines
+    assert not any("DroneRun" in x for x in lines)  # nothing recorded: nothing to say
+    assert report.data_lines([cell("BallRun", None)]) == []
 
 
 def test_family_average_covers_only_the_tasks_run():
@@ -181,11 +193,19 @@ def test_table2_reports_show_sdts_episodes_in_the_data(data_dir, monkeypatch):
     assert config["margin_targets"]["return"] is None  # no episode of these data keeps 0.05: the paper's targets
     task = get_task("BallRun")
     assert res["targets"] == {"return": task.target_reward, "suffix": task.target_suffix}
+    fp = load_dataset("BallRun", preset="smoke").fingerprint()
+    assert res["data_fingerprint"] == config["dataset"]["fingerprint"] == fp  # the run's data, kept in the cell
     text = report.report(plan).read_text()
     assert "## SDT's episodes in the data" in text and "(BallRun-episodes.png)" in text
+    assert f"| BallRun | `{fp}` (1) | |" in text
     assert (plan.out / "BallRun-episodes.png").stat().st_size > 1000
     monkeypatch.setenv("SDT_DATA_DIR", str(data_dir / "elsewhere"))  # no data here: the earlier figure stays
     drawn = (plan.out / "BallRun-episodes.png").read_bytes()
+    assert "(BallRun-episodes.png)" in report.report(plan).read_text()
+    assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn
+    other = synthetic_dataset(lengths=(30, 40, 35, 25), seed=3, violation_rate=0.0)
+    write_dataset(other, dataset_path("BallRun", "smoke"))  # another build here: not drawn over
+    assert other.fingerprint() != fp
     assert "(BallRun-episodes.png)" in report.report(plan).read_text()
     assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn
     (plan.out / "BallRun-episodes.png").unlink()  # neither data nor figure: no figure, still a report

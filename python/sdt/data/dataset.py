@@ -181,6 +181,12 @@ class Dataset:
     def episode_costs(self) -> np.ndarray:
         return self.episode_sums(self.costs)
 
+    def fingerprint(self) -> str:
+        """16 hex digits of sha256 over every array's checksum: equal for equal data
+        (the same build), whatever the file's path, timings or manifest."""
+        sums = json.dumps({k: array_checksum(v) for k, v in _arrays(self).items()}, sort_keys=True)
+        return hashlib.sha256(sums.encode()).hexdigest()[:16]
+
     def validate(self) -> "Dataset":
         """Check every shape and dtype; raise :class:`DatasetError` with the first problem."""
         _validate(self)

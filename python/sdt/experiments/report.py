@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -164,6 +165,7 @@ def report(plan: Plan) -> Path:
     if plan.name.startswith("table2"):
         lines += goal_lines(stats)
         lines += _episode_figures(plan, results)
+    lines += data_lines(results)
     png = _bar_plot(stats, order, plan.out / "summary.png", plan.name)
     if png:
         lines += [f"![{plan.name}](summary.png)", ""]
@@ -205,11 +207,32 @@ def _bar_plot(stats, order, path: Path, title: str) -> Optional[Path]:
     return path
 
 
+def data_lines(results: List[dict]) -> List[str]:
+    """Which build of each task's data its cells' runs were trained on (the fingerprint
+    recorded at training); a task whose cells come from more than one build is flagged,
+    since its rows then do not compare."""
+    rows = []
+    for task in ALL_TASKS:
+        fps = Counter(r.get("data_fingerprint") for r in results if r["cell"]["task"] == task)
+        known = sorted(fp for fp in fps if fp is not None)
+        if not known:
+            continue
+        builds = [f"`{fp}` ({fps[fp]})" for fp in known] + ([f"not recorded ({fps[None]})"] if None in fps else [])
+        flag = " **mixed: the rows do not compare** |" if len(known) > 1 else " |"
+        rows.append(f"| {task} | {', '.join(builds)} |{flag}")
+    if not rows:
+        return []
+    return ["## The data the cells were trained on", "",
+            "The fingerprint of each task's training data (`Dataset.fingerprint`, recorded by `sdt train`), "
+            "with its number of cells.", "", "| task | data (cells) | |", "|---|---|---|", *rows, ""]
+
+
 def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
     """Per task with SDT cells: where SDT's evaluation episodes land among the training
     data's episodes (return against robustness, as Figure 5's right panel), with both
-    target pairs of the data; where the task's data are not on this machine, the figure a
-    report drew earlier (where they were) is kept, and without one the task is left out."""
+    target pairs of the data.  Where the task's data are not on this machine, or are another
+    build than the one the SDT cells were trained on (their fingerprints), the figure a
+    report drew earlier is kept, and without one the task is left out."""
     from ..data.dataset import load_dataset
     from ..data.relabel import relabel
 
@@ -221,10 +244,14 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
             continue
         png = plan.out / f"{task}-episodes.png"
         try:
-            episodes_figure(task, relabel(load_dataset(task, preset=preset)), cells, png, plan.name)
+            ds = load_dataset(task, preset=preset)
         except FileNotFoundError:
-            if not png.is_file():
-                continue
+            ds = None
+        trained_on = {r.get("data_fingerprint") for r in cells} - {None}
+        if ds is not None and not trained_on - {ds.fingerprint()}:
+            episodes_figure(task, relabel(ds), cells, png, plan.name)
+        elif not png.is_file():
+            continue
         lines += [f"![{task}: SDT's episodes in the data]({png.name})", ""]
     return ["## SDT's episodes in the data", "",
             "Each evaluation episode of SDT (return, robustness) over the training data's episodes, with the "
