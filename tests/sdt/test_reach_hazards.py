@@ -1,0 +1,41 @@
+"""tools/reach_hazards.py: the steps at which a Reach episode breaks its hazard clause,
+attributed to a puddle or the Box."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+spec = importlib.util.spec_from_file_location("reach_hazards", Path(__file__).parents[2] / "tools" / "reach_hazards.py")
+reach_hazards = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(reach_hazards)
+
+PUDDLE = (np.array([[2.0, 0.0]]), np.array([1.0]))  # centre (m), contact radius
+
+
+def _traces(xy_m, clearance):
+    rows = np.array([(0.1 * h, 0.1 * x, 0.1 * y) for (x, y), h in zip(xy_m, clearance)])
+    return {"names": np.array(["hazard", "x", "y"]), "signals": rows, "lengths": np.array([len(rows)])}
+
+
+def test_a_long_stay_in_a_puddle_breaks_the_clause_and_a_short_touch_does_not():
+    # 10 steps: steps 1-2 in the puddle (a touch that recovers within 5 steps: allowed), then
+    # steps 4-9 at x = 6 touching something that is not the puddle (the Box) until the end
+    xy = [(0, 0), (1.5, 0), (2.5, 0), (3.5, 0)] + [(6, 0)] * 6
+    clearance = [1.0, -0.5, -0.5, 0.5] + [-0.1] * 6
+    (ep,) = reach_hazards.attribute(_traces(xy, clearance), [PUDDLE])
+    assert ep["fails"] == ["box"] * 6  # G(!(h>0) -> F[1,5] h>0) fails at each step of the last run
+    np.testing.assert_allclose(ep["first_xy"], [6.0, 0.0])
+    xy = [(0, 0)] + [(2.0, 0)] * 7 + [(4, 0)] * 2
+    clearance = [1.0] + [-1.0] * 7 + [1.0] * 2
+    (ep,) = reach_hazards.attribute(_traces(xy, clearance), [PUDDLE])
+    assert ep["fails"] == ["puddle"] * 2  # 7 steps inside: only the first two see no recovery in 5
+    (ep,) = reach_hazards.attribute(_traces([(0, 0), (1.5, 0), (4, 0)], [1.0, -0.5, 1.0]), [PUDDLE])
+    assert ep == {"fails": [], "first_xy": None}
+
+
+def test_a_trace_of_another_layout_is_refused():
+    # at (2.5, 0) the puddle is 0.5 m inside contact, but the signal says 1 m of clearance
+    with pytest.raises(ValueError, match="not its layout"):
+        reach_hazards.attribute(_traces([(0, 0), (2.5, 0)], [1.0, 1.0]), [PUDDLE])
