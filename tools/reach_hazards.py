@@ -1,8 +1,8 @@
 """Which hazard breaks a Reach policy's specification: for the traces of `sdt eval ...
 --traces F.npz` (signals x, y, hazard), find the steps at which the hazard clause of the
 spec, `G(!(hazard > 0) -> F[1,5] hazard > 0)`, fails (stlrob: the inner formula's
-robustness <= 0 there), attribute each to a puddle or pillar (at the place the
-episode's reset put it) or to the moving Box, and print per file how many episodes each
+robustness <= 0 there), attribute each to the puddles or pillars (at the places the
+episode's reset put them) or to the moving Box, and print per file how many episodes each
 breaks.
 
     python tools/reach_hazards.py results/ballreach-hazards/sdt-mse-seed*.npz
@@ -37,28 +37,30 @@ HAZARD_CLAUSE = "!(hazard > 0) -> F[1,5] hazard > 0"
 
 
 def layouts(task: str, seeds: Sequence[int], episodes: Sequence[int]) -> list:
-    """Per episode, (centres (k, 2) in metres, contact radii (k,)) of its static hazards;
-    `seeds` are the evaluation's rollout seeds (the env's are offset from them)."""
+    """Per episode, (centres (k, 2) in metres, contact radii (k,), their kind: "puddle" or
+    "pillar") of its static hazards; `seeds` are the evaluation's rollout seeds (the env's
+    are offset from them)."""
     env = make_env(task)
     try:
         out = []
         for seed, episode in zip(seeds, episodes):
             env.reset(seed=EVAL_SEED_OFFSET + int(seed), options={"episode_index": int(episode)})
             probe = _HazardProbe(env.unwrapped)
-            out.append((probe.centres()[~probe.is_box], probe.radius[~probe.is_box]))
+            kinds = {type(ob).__name__.lower() for ob, box in zip(probe.obstacles, probe.is_box) if not box}
+            out.append((probe.centres()[~probe.is_box], probe.radius[~probe.is_box], "/".join(sorted(kinds))))
         return out
     finally:
         env.close()
 
 
 def attribute(traces: dict, layout: list) -> list:
-    """Per episode: the hazard ("puddle" for any static one, or "box") of each step at
-    which the hazard clause fails, and the agent's xy (metres) at the first such step."""
+    """Per episode: the hazard (the static hazards' kind, or "box") of each step at which
+    the hazard clause fails, and the agent's xy (metres) at the first such step."""
     names = [str(n) for n in traces["names"]]
     clause = stlrob.compile(HAZARD_CLAUSE, signals=["hazard"])
     rows = np.asarray(traces["signals"], dtype=np.float64)
     out, start = [], 0
-    for n, (centres, radii) in zip(np.asarray(traces["lengths"], dtype=np.int64), layout):
+    for n, (centres, radii, kind) in zip(np.asarray(traces["lengths"], dtype=np.int64), layout):
         ep = rows[start:start + n]
         xy = ep[:, [names.index("x"), names.index("y")]] / OBS_SCALE
         hazard = ep[:, names.index("hazard")]
@@ -67,7 +69,7 @@ def attribute(traces: dict, layout: list) -> list:
             msg = f"episode {len(out)}: the hazard signal exceeds a static hazard's clearance: not its layout"
             raise ValueError(msg)
         bad = np.flatnonzero(clause.signal({"hazard": hazard}) <= 0)
-        owner = np.where(clear[bad].min(axis=1, initial=np.inf) <= 0, "puddle", "box")
+        owner = np.where(clear[bad].min(axis=1, initial=np.inf) <= 0, kind, "box")
         out.append({"fails": list(owner), "first_xy": xy[bad[0]] if bad.size else None})
         start += n
     return out

@@ -11,7 +11,7 @@ spec = importlib.util.spec_from_file_location("reach_hazards", Path(__file__).pa
 reach_hazards = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(reach_hazards)
 
-PUDDLE = (np.array([[2.0, 0.0]]), np.array([1.0]))  # centre (m), contact radius
+PUDDLE = (np.array([[2.0, 0.0]]), np.array([1.0]), "puddle")  # centre (m), contact radius, kind
 
 
 def _traces(xy_m, clearance):
