@@ -2,7 +2,7 @@
 one task and method over the same grid, and print the grid of the mean rate / achieved
 return / achieved robustness over the runs, with the runs' rates at each point.
 
-    python tools/pool_align.py results/align-mse/DroneRun/seed*/alignment.json
+    python tools/pool_align.py results/cpu/diagnostics/align-mse/DroneRun/seed*/alignment.json
 """
 
 from __future__ import annotations

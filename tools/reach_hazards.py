@@ -5,17 +5,22 @@ robustness <= 0 there), attribute each to the puddles or pillars (at the places 
 episode's reset put them) or to the moving Box, and print per file how many episodes each
 breaks.
 
-    python tools/reach_hazards.py results/ballreach-hazards/sdt-mse-seed*.npz
+    python tools/reach_hazards.py results/cpu/diagnostics/BallReach-sdt-mse-hazards/sdt-mse-seed*.npz
+    python tools/reach_hazards.py --data BallReach      # the same clause on the training data
+
+With `--data TASK` it reads the task's dataset (`sdt collect TASK`) instead and prints, per
+behaviour family (scripted controllers, knobs, bursts, and the PPO policies by cost
+limit), the share of episodes that keep the hazard clause and the share that satisfy the
+spec, and the behaviour policy that keeps it most often.
 
 `hazard` is 0.1 x the clearance to the nearest hazard (docs/envs.md, "Signals"), and a
 static hazard's clearance is its distance from the agent's xy minus the contact radius.
 A failing step is a static hazard's when that hazard's clearance at the step's xy is
 <= 0, and the Box's otherwise (the Box is the only hazard that moves; for a drone "box"
-also covers its height limit, which the hazard signal includes).  A trace whose
-hazard signal is ever larger than a static hazard's clearance was not run on the layout
-rebuilt here, and is refused.  Each episode's
-layout comes from resetting the task's env as the evaluation did, with the episode's
-seed and index.
+also covers its height limit, which the hazard signal includes).  Each episode's layout
+comes from resetting the task's env as the evaluation did, with the episode's seed and
+index; a trace whose hazard signal is ever larger than a static hazard's clearance was
+not run on that layout, and is refused.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import Sequence
 
 import numpy as np
 import stlrob
+from sdt.data.dataset import load_dataset
 from sdt.data.envs import _HazardProbe, make_env
 from sdt.data.tasks import get_task
 from sdt.evaluate import EVAL_SEED_OFFSET
@@ -75,10 +81,65 @@ def attribute(traces: dict, layout: list) -> list:
     return out
 
 
+def _family(behavior: dict) -> str:
+    """"scripted", "knobs", "burst", or a PPO policy's cost limit ("limit-10")."""
+    if behavior.get("family") != "ppo":
+        return str(behavior.get("family"))
+    return Path(str(behavior.get("checkpoint", "?"))).name.split("-step")[0]
+
+
+def data_families(task: str, preset: str = "default") -> dict:
+    """Per behaviour family of the task's dataset: episodes, and the shares that keep the
+    hazard clause and satisfy the spec; and the single behaviour (of >= 5 episodes) that
+    keeps the clause most often, as (name, kept, episodes), or None."""
+    ds = load_dataset(task, preset)
+    spec = stlrob.compile(ds.spec)
+    clause = stlrob.compile(f"G({HAZARD_CLAUSE})", signals=["hazard"])
+    lengths = ds.episode_lengths
+    rows = np.column_stack([ds.signals[n] for n in spec.signals])
+    satisfied = spec.robustness_batch(rows, lengths=lengths) > 0
+    kept = clause.robustness_batch(ds.signals["hazard"][:, None], lengths=lengths) > 0
+    behaviors = ds.manifest["behaviors"]
+    out = {}
+    for fam in sorted({_family(b) for b in behaviors}):
+        m = np.isin(ds.episode_behavior, [b["id"] for b in behaviors if _family(b) == fam])
+        out[fam] = {"episodes": int(m.sum()), "keep": float(kept[m].mean()), "satisfy": float(satisfied[m].mean())}
+    best = None
+    for b in behaviors:
+        m = ds.episode_behavior == b["id"]
+        if m.sum() >= 5 and (best is None or kept[m].mean() > best[1] / best[2]):
+            name = Path(str(b["checkpoint"])).stem if "checkpoint" in b else _family(b)
+            best = (name, int(kept[m].sum()), int(m.sum()))
+    return {"all": {"episodes": len(lengths), "keep": float(kept.mean()), "satisfy": float(satisfied.mean())},
+            "families": out, "best": best}
+
+
+def _print_data(task: str) -> None:
+    res = data_families(task)
+    a = res["all"]
+    print(f"{task} data: {a['episodes']} episodes; the hazard clause holds in {a['keep']:.1%}, the spec in "
+          f"{a['satisfy']:.1%}")
+    for fam, f in res["families"].items():
+        print(f"  {fam:10s} {f['episodes']:4d} episodes: clause {f['keep']:.2f}, spec {f['satisfy']:.2f}")
+    if res["best"]:
+        name, kept, n = res["best"]
+        print(f"  the behaviour that keeps the clause most often: {name}, {kept} of {n} episodes")
+
+
 def main(argv: Sequence[str] = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("files", nargs="+", type=Path, help="traces of `sdt eval --traces` on one Reach task")
+    ap.add_argument("files", nargs="*", type=Path, help="traces of `sdt eval --traces` on one Reach task")
+    ap.add_argument("--data", metavar="TASK", help="the task's training data instead of traces")
     a = ap.parse_args(argv)
+    if a.data:
+        try:
+            _print_data(get_task(a.data).name)
+        except (OSError, ValueError, KeyError) as e:
+            msg = f"error: {e}"
+            raise SystemExit(msg) from None
+        return
+    if not a.files:
+        ap.error("give traces, or --data TASK")
     try:
         loaded = [dict(np.load(p, allow_pickle=False)) for p in a.files]
         tasks = {str(t["task"]) for t in loaded}

@@ -39,3 +39,30 @@ def test_a_trace_of_another_layout_is_refused():
     # at (2.5, 0) the puddle is 0.5 m inside contact, but the signal says 1 m of clearance
     with pytest.raises(ValueError, match="not its layout"):
         reach_hazards.attribute(_traces([(0, 0), (2.5, 0)], [1.0, 1.0]), [PUDDLE])
+
+
+def test_data_families_count_the_clause_and_the_spec_per_behaviour(tmp_path, monkeypatch, capsys):
+    from sdt.data.dataset import dataset_path, write_dataset
+    from sdt_testdata import synthetic_dataset
+
+    monkeypatch.setenv("SDT_DATA_DIR", str(tmp_path))
+    ds = synthetic_dataset("BallReach", lengths=(8,) * 10, seed=1)
+    hazard = np.full((10, 8), 0.05)
+    hazard[2, 1:4] = -0.01  # a 3-step touch that recovers: the clause holds
+    hazard[[3, 4, 6, 7, 8, 9], 1:7] = -0.01  # 6 steps in a hazard: the clause fails
+    x, y = np.zeros((10, 8)), np.zeros((10, 8))
+    for e in (0, 5):  # goal A, then goal B: the whole spec holds
+        x[e, 2], y[e, 2], x[e, 5], y[e, 5] = -0.6, 0.6, 0.6, 0.6
+    ds.signals.update(hazard=hazard.ravel(), x=x.ravel(), y=y.ravel())
+    ds.costs[:] = (ds.signals["hazard"] <= 0).astype(np.float32)
+    ds.episode_behavior = np.repeat([0, 1], 5)
+    ds.manifest["behaviors"] = [{"family": "ppo", "id": 0, "checkpoint": "p/BallReach/limit-0-step-00300000.npz"},
+                                {"family": "knobs", "id": 1}]
+    write_dataset(ds, dataset_path("BallReach"))
+    res = reach_hazards.data_families("BallReach")
+    assert res["all"] == {"episodes": 10, "keep": 0.4, "satisfy": 0.2}
+    assert res["families"] == {"limit-0": {"episodes": 5, "keep": 0.6, "satisfy": 0.2},
+                               "knobs": {"episodes": 5, "keep": 0.2, "satisfy": 0.2}}
+    assert res["best"] == ("limit-0-step-00300000", 3, 5)
+    reach_hazards.main(["--data", "BallReach"])
+    assert "limit-0-step-00300000, 3 of 5 episodes" in capsys.readouterr().out
