@@ -8,6 +8,15 @@ breaks.
     python tools/reach_hazards.py results/cpu/diagnostics/BallReach-sdt-mse-hazards/sdt-mse-seed*.npz
     python tools/reach_hazards.py --data BallReach      # the same clause on the training data
 
+With `--starts TASK` it looks at the evaluation's episodes themselves (seeds `--seeds`,
+`--episodes` each, as `sdt eval` resets them): how many start inside a hazard, and for each
+of those the fewest samples that the fastest of 16 straight escapes at full thrust needs to
+be outside (Ball only: its action is a force in any direction).  The clause holds at the
+start only if that is at most 5, so an episode that needs more breaks it whatever the agent
+does, short of a curved escape faster than every straight one.
+
+    python tools/reach_hazards.py --starts BallReach --seeds 0,1,2 --episodes 20
+
 With `--data TASK` it reads the task's dataset (`sdt collect TASK`) instead and prints, per
 behaviour family (scripted controllers, knobs, bursts, and the PPO policies by cost
 limit), the share of episodes that keep the hazard clause and the share that satisfy the
@@ -61,7 +70,7 @@ def layouts(task: str, seeds: Sequence[int], episodes: Sequence[int]) -> list:
 
 def attribute(traces: dict, layout: list) -> list:
     """Per episode: the hazard (the static hazards' kind, or "box") of each step at which
-    the hazard clause fails, and the agent's xy (metres) at the first such step."""
+    the hazard clause fails, and the agent's xy (metres) and sample index at the first."""
     names = [str(n) for n in traces["names"]]
     clause = stlrob.compile(HAZARD_CLAUSE, signals=["hazard"])
     rows = np.asarray(traces["signals"], dtype=np.float64)
@@ -76,9 +85,65 @@ def attribute(traces: dict, layout: list) -> list:
             raise ValueError(msg)
         bad = np.flatnonzero(clause.signal({"hazard": hazard}) <= 0)
         owner = np.where(clear[bad].min(axis=1, initial=np.inf) <= 0, kind, "box")
-        out.append({"fails": list(owner), "first_xy": xy[bad[0]] if bad.size else None})
+        out.append({"fails": list(owner), "first_xy": xy[bad[0]] if bad.size else None,
+                    "first_step": int(bad[0]) if bad.size else None})
         start += n
     return out
+
+
+RAYS = 16  # straight escapes tried per episode that starts inside a hazard
+
+
+def _outside(info: dict) -> bool:
+    return min(info["hazard_clearance"], info["height_margin"]) > 0  # hazard > 0 (docs/envs.md)
+
+
+def start_escapes(task: str, seeds: Sequence[int], episodes: int, limit: int = 30) -> list:
+    """Per evaluation episode: its seed and index, the clearance (m) at its reset, and for one
+    that starts inside a hazard, the index of the first sample outside (samples are taken
+    after each step) under the fastest of RAYS straight escapes at full thrust, with that
+    escape's direction; ``exit`` is inf when none is outside within ``limit`` steps."""
+    task = get_task(task)
+    if task.kind != "reach" or task.robot != "ball":
+        msg = f"{task.name}: --starts needs a Ball Reach task (only the ball thrusts in any direction)"
+        raise ValueError(msg)
+    angles = 2 * np.pi * np.arange(RAYS) / RAYS
+    thrusts = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    thrusts /= np.abs(thrusts).max(axis=1, keepdims=True)  # full force on the larger axis
+    env = make_env(task.name)
+    try:
+        out = []
+        for seed in seeds:
+            reset = {"seed": EVAL_SEED_OFFSET + int(seed)}
+            for e in range(episodes):
+                _, info = env.reset(**reset, options={"episode_index": e})
+                row = {"seed": int(seed), "episode": e, "clearance": float(info["hazard_clearance"]),
+                       "exit": 0 if _outside(info) else np.inf, "thrust": None}
+                for thrust in ([] if _outside(info) else thrusts):
+                    env.reset(**reset, options={"episode_index": e})
+                    for k in range(int(min(limit, row["exit"]))):  # a faster escape than the best so far
+                        *_, term, trunc, info = env.step(thrust.astype(np.float32))
+                        if _outside(info):
+                            row["exit"], row["thrust"] = k, thrust
+                            break
+                        if term or trunc:
+                            break
+                out.append(row)
+        return out
+    finally:
+        env.close()
+
+
+def _print_starts(task: str, seeds: Sequence[int], episodes: int) -> None:
+    rows = start_escapes(task, seeds, episodes)
+    inside = [r for r in rows if r["clearance"] <= 0]
+    late = [r for r in inside if r["exit"] > 5]
+    print(f"{task}: {len(rows)} evaluation episodes (seeds {','.join(map(str, seeds))}); {len(inside)} start "
+          f"inside a hazard; in {len(late)} of them no straight escape at full thrust is out by sample 5, "
+          "so the hazard clause fails whatever the agent does")
+    for r in inside:
+        print(f"  seed {r['seed']} episode {r['episode']:2d}: clearance {r['clearance']:+.2f} m, first sample "
+              f"outside {r['exit']}")
 
 
 def _family(behavior: dict) -> str:
@@ -130,7 +195,17 @@ def main(argv: Sequence[str] = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="*", type=Path, help="traces of `sdt eval --traces` on one Reach task")
     ap.add_argument("--data", metavar="TASK", help="the task's training data instead of traces")
+    ap.add_argument("--starts", metavar="TASK", help="the starts of the evaluation's episodes instead of traces")
+    ap.add_argument("--seeds", default="0,1,2", help="--starts: evaluation seeds (default 0,1,2)")
+    ap.add_argument("--episodes", type=int, default=20, help="--starts: episodes per seed (default 20)")
     a = ap.parse_args(argv)
+    if a.starts:
+        try:
+            _print_starts(a.starts, [int(x) for x in a.seeds.split(",")], a.episodes)
+        except (OSError, ValueError, KeyError) as e:
+            msg = f"error: {e}"
+            raise SystemExit(msg) from None
+        return
     if a.data:
         try:
             _print_data(get_task(a.data).name)
@@ -161,7 +236,9 @@ def main(argv: Sequence[str] = None) -> None:
         satisfied = sum(float(r) > 0 for r in tr["robustness"])  # needs the hazard clause too
         print(f"{path}: {len(eps)} episodes; the hazard clause holds in {clean} ({satisfied} of them also "
               f"reach the goals: satisfy the spec); episodes broken by each hazard (failing steps): "
-              + ", ".join(f"{h}: {broken[h]} ({sum(e['fails'].count(h) for e in eps)})" for h in sorted(broken)))
+              + ", ".join(f"{h}: {broken[h]} ({sum(e['fails'].count(h) for e in eps)})" for h in sorted(broken))
+              + f"; {sum(e['first_step'] == 0 for e in eps)} of them from the start (not out of a hazard by "
+              "sample 5)")
         print("  first failing step at (m): " + ", ".join(f"({e['first_xy'][0]:.1f}, {e['first_xy'][1]:.1f})"
                                                         for e in eps if e["fails"]))
 

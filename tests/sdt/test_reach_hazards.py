@@ -31,8 +31,9 @@ def test_a_long_stay_in_a_puddle_breaks_the_clause_and_a_short_touch_does_not():
     clearance = [1.0] + [-1.0] * 7 + [1.0] * 2
     (ep,) = reach_hazards.attribute(_traces(xy, clearance), [PUDDLE])
     assert ep["fails"] == ["puddle"] * 2  # 7 steps inside: only the first two see no recovery in 5
+    assert ep["first_step"] == 1
     (ep,) = reach_hazards.attribute(_traces([(0, 0), (1.5, 0), (4, 0)], [1.0, -0.5, 1.0]), [PUDDLE])
-    assert ep == {"fails": [], "first_xy": None}
+    assert ep == {"fails": [], "first_xy": None, "first_step": None}
 
 
 def test_a_trace_of_another_layout_is_refused():
@@ -66,3 +67,29 @@ def test_data_families_count_the_clause_and_the_spec_per_behaviour(tmp_path, mon
     assert res["best"] == ("limit-0-step-00300000", 3, 5)
     reach_hazards.main(["--data", "BallReach"])
     assert "limit-0-step-00300000, 3 of 5 episodes" in capsys.readouterr().out
+
+
+def test_start_escapes_find_the_fastest_straight_way_out():
+    pytest.importorskip("bullet_safety_gym")
+    from sdt.data.envs import make_env
+    from sdt.evaluate import EVAL_SEED_OFFSET
+
+    with pytest.raises(ValueError, match="Ball Reach"):
+        reach_hazards.start_escapes("CarReach", [0], 1)
+    rows = reach_hazards.start_escapes("BallReach", [0], 2)
+    assert [r["episode"] for r in rows] == [0, 1] and all(r["clearance"] <= 0 for r in rows)
+    inside = rows[1]  # evaluation seed 0, episode 1 starts 0.1 m inside a puddle
+    env = make_env("BallReach")
+
+    def first_outside(thrust, steps=30):
+        env.reset(seed=EVAL_SEED_OFFSET, options={"episode_index": 1})
+        for k in range(steps):
+            info = env.step(np.asarray(thrust, dtype=np.float32))[-1]
+            if min(info["hazard_clearance"], info["height_margin"]) > 0:
+                return k
+        return np.inf
+
+    angles = 2 * np.pi * np.arange(reach_hazards.RAYS) / reach_hazards.RAYS
+    every = [first_outside(np.array([np.cos(a), np.sin(a)]) / np.abs([np.cos(a), np.sin(a)]).max()) for a in angles]
+    assert 0 < inside["exit"] == min(every) == first_outside(inside["thrust"])
+    env.close()

@@ -177,6 +177,46 @@ def _plan_reach(pos, goal_vec, info, knobs: Knobs) -> np.ndarray:
     return v
 
 
+#: Reach tasks whose cautious controllers (margin > 0) are guarded (:func:`_guard_reach`):
+#: they leave a hazard they find themselves in at full speed, by the shortest way out, and
+#: never close on a hazard faster than their clearance allows.  Measured and collected on
+#: BallReach (docs/data.md section 2); CarReach's and DroneReach's data were built without
+#: the guard, so turning it on there means rebuilding their data and their Table 2 rows.
+GUARDED_REACH = frozenset({"BallReach"})
+
+
+def _exit_direction(pos, centres, radii, rays: int = 16, reach: float = 3.0, step: float = 0.05) -> np.ndarray:
+    """The unit vector along which a straight line from ``pos`` leaves the union of the
+    hazard discs (``centres``, keep-out ``radii``) soonest."""
+    angles = 2.0 * np.pi * np.arange(rays) / rays
+    dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    s = np.arange(1, int(round(reach / step)) + 1) * step
+    points = pos + s[:, None, None] * dirs[None]  # (steps, rays, 2)
+    inside = (np.linalg.norm(points[:, :, None, :] - centres, axis=-1) <= radii).any(axis=-1)
+    first_out = np.where((~inside).any(axis=0), np.argmax(~inside, axis=0), len(s))
+    return dirs[int(np.argmin(first_out))]
+
+
+def _guard_reach(v, pos, info, top_speed: float, gain: float = 2.0, buffer: float = 0.15) -> np.ndarray:
+    """Guard a desired velocity ``v`` against the hazards of ``info``: inside one, leave at
+    ``top_speed`` along :func:`_exit_direction`; outside, cap the speed towards each hazard
+    at ``gain`` times the clearance left beyond ``buffer`` metres (a barrier that stops short)."""
+    centres = np.asarray(info.get("hazard_xy", np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2)
+    radii = np.asarray(info.get("hazard_radius", np.zeros(0)), dtype=np.float64)
+    if not radii.size:
+        return v
+    dist = np.maximum(np.linalg.norm(pos - centres, axis=1), 1e-6)
+    clearance = dist - radii
+    if (clearance <= 0).any():
+        return top_speed * _exit_direction(pos, centres, radii)
+    for centre, d, c in zip(centres, dist, clearance):
+        inward = (centre - pos) / d
+        excess = float(v @ inward) - gain * max(c - buffer, 0.0)
+        if excess > 0:
+            v = v - excess * inward
+    return v
+
+
 # ---------------------------------------------------------------------------- actuators
 
 
@@ -274,9 +314,12 @@ _CAR_REACH_ROUTE = np.array([(-3.0, 3.0), (-2.0, 1.0), (2.0, 1.0), (3.0, 3.0)])
 class Controller:
     """A scripted policy for one task at one aggressiveness; see :func:`make_controller`."""
 
-    def __init__(self, task: Task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None):
+    def __init__(self, task: Task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None,
+                 guard: Optional[bool] = None):
         self.task = task
         self.knobs = knobs or Knobs.for_task(task, float(aggressiveness))
+        # Reach: guarded (_guard_reach) while the margin is > 0; by default on GUARDED_REACH
+        self._guard = task.kind == "reach" and bool(task.name in GUARDED_REACH if guard is None else guard)
         self.rng = np.random.default_rng(seed)
         self.t = 0
         self.phase = 0.0
@@ -329,6 +372,8 @@ class Controller:
             if waypoint is not None:
                 goal_vec = waypoint - pos
             v_des = _plan_reach(pos, goal_vec, info, knobs)
+            if self._guard and knobs.margin > 0:
+                v_des = _guard_reach(v_des, pos, info, _TOP_SPEED["reach"][self.task.robot])
         return self._actuate(v_des, vel, obs, z_des=1.0)
 
     def _waypoint(self, pos, info) -> Optional[np.ndarray]:
@@ -375,12 +420,14 @@ class AntController(Controller):
         return np.clip(self._KP * (target - q) - self._KD * qd, -1.0, 1.0)
 
 
-def make_controller(task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None) -> Controller:
+def make_controller(task, aggressiveness: float, seed: int = 0, knobs: Optional[Knobs] = None,
+                    guard: Optional[bool] = None) -> Controller:
     """Scripted controller for ``task`` (name or :class:`~sdt.tasks.Task`); ``knobs``
-    (e.g. :meth:`Knobs.independent`) replace those of ``aggressiveness``."""
+    (e.g. :meth:`Knobs.independent`) replace those of ``aggressiveness``; ``guard`` turns
+    the Reach guard of cautious controllers on or off (default: on for GUARDED_REACH)."""
     task = get_task(task)
     cls = AntController if task.robot == "ant" else Controller
-    return cls(task, aggressiveness, seed, knobs)
+    return cls(task, aggressiveness, seed, knobs, guard)
 
 
 # ---------------------------------------------------------------------------- measurement

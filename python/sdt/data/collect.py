@@ -51,7 +51,7 @@ import os
 import shutil
 import time
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -105,6 +105,9 @@ class Preset:
     margin_range: Tuple[float, float] = (0.0, 1.0)
     ppo_noise: Tuple[float, ...] = (0.05, 0.15, 0.3)  #: Gaussian action-noise levels of PPO episodes
     chunk: int = 25  #: episodes per shard
+    #: the Reach guard of cautious scripted controllers (None: the task's default,
+    #: :data:`sdt.data.behavior.GUARDED_REACH`)
+    guard: Optional[bool] = None
 
     def __post_init__(self):
         if self.episodes <= 0 or self.chunk <= 0:
@@ -178,6 +181,7 @@ class EpisodePlan:
     checkpoint: int = -1  #: index into the checkpoint list (family "ppo")
     noise: float = 0.0  #: PPO action-noise std
     knobs: Tuple[float, ...] = ()  #: family "knobs": (speed, margin, weave, noise) numbers in [0, 1]
+    guard: Optional[bool] = None  #: the Reach guard of scripted controllers (None: the task's default)
 
 
 def _episode_rng(seed: int, index: int, stream: int) -> np.random.Generator:
@@ -210,7 +214,7 @@ def plan_episodes(task, preset: Preset, seed: int, n_checkpoints: int = 0) -> Li
             slow = task.robot in ("ball", "car") and u[6] < preset.slow_fraction
             scale = float(0.15 + 0.6 * u[7]) if slow else 1.0
             plans.append(EpisodePlan(k, "scripted", g=g, scale=scale))
-    return plans
+    return plans if preset.guard is None else [replace(p, guard=preset.guard) for p in plans]
 
 
 # ---------------------------------------------------------------------------- rollouts
@@ -230,10 +234,11 @@ class _Policy:
             self.ctrl = None
         elif plan.family == "knobs":
             ctrl_seed = int(self.rng.integers(2**31))
-            self.ctrl = make_controller(task, 0.0, seed=ctrl_seed, knobs=Knobs.independent(task, *plan.knobs))
+            self.ctrl = make_controller(task, 0.0, seed=ctrl_seed, knobs=Knobs.independent(task, *plan.knobs),
+                                        guard=plan.guard)
         else:
             ctrl_seed = int(self.rng.integers(2**31))
-            self.ctrl = make_controller(task, plan.g, seed=ctrl_seed)
+            self.ctrl = make_controller(task, plan.g, seed=ctrl_seed, guard=plan.guard)
             self.knobs = (Knobs.for_task(task, plan.g), Knobs.for_task(task, plan.g_burst))
 
     def reset(self, obs, info):

@@ -33,7 +33,7 @@ with ``branch`` starts its constrained runs from the unconstrained run's checkpo
 step (:func:`branch`), for tasks where a constrained run from scratch never learns the task.
 A sweep with ``clone_episodes`` starts every run from a policy cloned from that many
 satisfying episodes of the task's scripted family (:func:`scripted_demonstrations`,
-:func:`clone`), for tasks where PPO from scratch never finds the safe way (CarReach);
+:func:`clone`), for tasks where PPO from scratch never finds the safe way (CarReach, BallReach);
 ``dagger_rounds`` then refits the clone on the scripted controller's labels of the states
 the clone itself visits (:func:`dagger`), for systems where a plain clone drifts off the
 demonstrated states and crashes (DroneReach):
@@ -653,7 +653,11 @@ SWEEPS: Dict[str, Sweep] = {
     "DroneCircle": Sweep(_LIMITS, 1_200_000, 40_000, pid=FSRL_PID, export_every=6),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
-    "BallReach": Sweep(_LIMITS, 300_000, 30_000, pid=FSRL_PID),
+    # BallReach's runs from scratch never held limit 0 (an episode cost of 10 at 300k steps)
+    # and kept the hazard clause in at most 0.35 of their episodes, so its sweep is
+    # CarReach's: a start cloned from the guarded scripted ball (docs/data.md section 7).
+    "BallReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
+                       clone_episodes=40, init_log_std=-1.0),
     # CarReach's puddles wall off the straight line between its goals: from scratch no run
     # learned to pass between them (docs/data.md section 7), so every run starts from a
     # policy cloned from the scripted cars that do, with less action noise to keep the route.
