@@ -180,8 +180,9 @@ def _plan_reach(pos, goal_vec, info, knobs: Knobs) -> np.ndarray:
 #: Reach tasks whose cautious controllers (margin > 0) are guarded (:func:`_guard_reach`):
 #: they leave a hazard they find themselves in at full speed, by the shortest way out, and
 #: never close on a hazard faster than their clearance allows.  Measured and collected on
-#: BallReach (docs/data.md section 2); CarReach's and DroneReach's data were built without
-#: the guard, so turning it on there means rebuilding their data and their Table 2 rows.
+#: BallReach (docs/envs.md section 6; docs/results.md, "BallReach on guarded behaviour");
+#: CarReach's and DroneReach's data were built without the guard, so turning it on there
+#: means rebuilding their data and their Table 2 rows.
 GUARDED_REACH = frozenset({"BallReach"})
 
 
