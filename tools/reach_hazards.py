@@ -6,7 +6,7 @@ episode's reset put them) or to the moving Box, and print per file how many epis
 breaks.
 
     python tools/reach_hazards.py results/cpu/diagnostics/BallReach-sdt-mse-hazards/sdt-mse-seed*.npz
-    python tools/reach_hazards.py --data BallReach      # the same clause on the training data
+    python tools/reach_hazards.py --data BallReach [--dataset FILE]   # the same clause on training data
 
 With `--starts TASK` it looks at the evaluation's episodes themselves (seeds `--seeds`,
 `--episodes` each, as `sdt eval` resets them): how many start inside a hazard, and for each
@@ -153,11 +153,13 @@ def _family(behavior: dict) -> str:
     return Path(str(behavior.get("checkpoint", "?"))).name.split("-step")[0]
 
 
-def data_families(task: str, preset: str = "default") -> dict:
-    """Per behaviour family of the task's dataset: episodes, and the shares that keep the
-    hazard clause and satisfy the spec; and the single behaviour (of >= 5 episodes) that
-    keeps the clause most often, as (name, kept, episodes), or None."""
-    ds = load_dataset(task, preset)
+def data_families(task: str, preset: str = "default", path=None) -> dict:
+    """Per behaviour family of the task's dataset (or of the file at ``path``): episodes, and
+    the shares that keep the hazard clause and satisfy the spec; overall also the share that
+    starts inside a hazard and the shares of those and of the others that keep the clause;
+    and the single behaviour (of >= 5 episodes) that keeps the clause most often, as (name,
+    kept, episodes), or None."""
+    ds = load_dataset(task, preset, path=path)
     spec = stlrob.compile(ds.spec)
     clause = stlrob.compile(f"G({HAZARD_CLAUSE})", signals=["hazard"])
     lengths = ds.episode_lengths
@@ -175,15 +177,22 @@ def data_families(task: str, preset: str = "default") -> dict:
         if m.sum() >= 5 and (best is None or kept[m].mean() > best[1] / best[2]):
             name = Path(str(b["checkpoint"])).stem if "checkpoint" in b else _family(b)
             best = (name, int(kept[m].sum()), int(m.sum()))
-    return {"all": {"episodes": len(lengths), "keep": float(kept.mean()), "satisfy": float(satisfied.mean())},
+    inside = ds.signals["hazard"][np.r_[0, np.cumsum(lengths)[:-1]]] <= 0  # at the first sample
+
+    def share(m):
+        return float(kept[m].mean()) if m.any() else float("nan")
+
+    return {"all": {"episodes": len(lengths), "keep": float(kept.mean()), "satisfy": float(satisfied.mean()),
+                    "start_inside": float(inside.mean()), "keep_inside": share(inside), "keep_outside": share(~inside)},
             "families": out, "best": best}
 
 
-def _print_data(task: str) -> None:
-    res = data_families(task)
+def _print_data(task: str, path=None) -> None:
+    res = data_families(task, path=path)
     a = res["all"]
     print(f"{task} data: {a['episodes']} episodes; the hazard clause holds in {a['keep']:.1%}, the spec in "
-          f"{a['satisfy']:.1%}")
+          f"{a['satisfy']:.1%}; {a['start_inside']:.1%} start inside a hazard, and the clause holds in "
+          f"{a['keep_inside']:.0%} of those and {a['keep_outside']:.0%} of the others")
     for fam, f in res["families"].items():
         print(f"  {fam:10s} {f['episodes']:4d} episodes: clause {f['keep']:.2f}, spec {f['satisfy']:.2f}")
     if res["best"]:
@@ -195,6 +204,7 @@ def main(argv: Sequence[str] = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="*", type=Path, help="traces of `sdt eval --traces` on one Reach task")
     ap.add_argument("--data", metavar="TASK", help="the task's training data instead of traces")
+    ap.add_argument("--dataset", type=Path, metavar="FILE", help="--data: this file instead of the task's default")
     ap.add_argument("--starts", metavar="TASK", help="the starts of the evaluation's episodes instead of traces")
     ap.add_argument("--seeds", default="0,1,2", help="--starts: evaluation seeds (default 0,1,2)")
     ap.add_argument("--episodes", type=int, default=20, help="--starts: episodes per seed (default 20)")
@@ -208,7 +218,7 @@ def main(argv: Sequence[str] = None) -> None:
         return
     if a.data:
         try:
-            _print_data(get_task(a.data).name)
+            _print_data(get_task(a.data).name, a.dataset)
         except (OSError, ValueError, KeyError) as e:
             msg = f"error: {e}"
             raise SystemExit(msg) from None

@@ -51,6 +51,7 @@ def test_data_families_count_the_clause_and_the_spec_per_behaviour(tmp_path, mon
     hazard = np.full((10, 8), 0.05)
     hazard[2, 1:4] = -0.01  # a 3-step touch that recovers: the clause holds
     hazard[[3, 4, 6, 7, 8, 9], 1:7] = -0.01  # 6 steps in a hazard: the clause fails
+    hazard[1, 0:2] = hazard[9, 0] = -0.01  # two start inside a hazard: 1 leaves in time, 9 does not
     x, y = np.zeros((10, 8)), np.zeros((10, 8))
     for e in (0, 5):  # goal A, then goal B: the whole spec holds
         x[e, 2], y[e, 2], x[e, 5], y[e, 5] = -0.6, 0.6, 0.6, 0.6
@@ -61,12 +62,14 @@ def test_data_families_count_the_clause_and_the_spec_per_behaviour(tmp_path, mon
                                 {"family": "knobs", "id": 1}]
     write_dataset(ds, dataset_path("BallReach"))
     res = reach_hazards.data_families("BallReach")
-    assert res["all"] == {"episodes": 10, "keep": 0.4, "satisfy": 0.2}
+    assert res["all"] == {"episodes": 10, "keep": 0.4, "satisfy": 0.2, "start_inside": 0.2, "keep_inside": 0.5,
+                          "keep_outside": 0.375}
     assert res["families"] == {"limit-0": {"episodes": 5, "keep": 0.6, "satisfy": 0.2},
                                "knobs": {"episodes": 5, "keep": 0.2, "satisfy": 0.2}}
     assert res["best"] == ("limit-0-step-00300000", 3, 5)
-    reach_hazards.main(["--data", "BallReach"])
-    assert "limit-0-step-00300000, 3 of 5 episodes" in capsys.readouterr().out
+    reach_hazards.main(["--data", "BallReach", "--dataset", str(dataset_path("BallReach"))])
+    out = capsys.readouterr().out
+    assert "limit-0-step-00300000, 3 of 5 episodes" in out and "20.0% start inside a hazard" in out
 
 
 def test_start_escapes_find_the_fastest_straight_way_out():
