@@ -653,9 +653,9 @@ SWEEPS: Dict[str, Sweep] = {
     "DroneCircle": Sweep(_LIMITS, 1_200_000, 40_000, pid=FSRL_PID, export_every=6),
     "DroneRun": Sweep(_LIMITS, 400_000, 40_000),
     "AntRun": Sweep(_LIMITS, 600_000, 60_000, pid=FSRL_PID),
-    # BallReach's runs from scratch never held limit 0 (an episode cost of 10 at 300k steps)
-    # and kept the hazard clause in at most 0.35 of their episodes, so its sweep is
-    # CarReach's: a start cloned from the guarded scripted ball (docs/data.md section 7).
+    # BallReach: CarReach's recipe, a start cloned from the guarded scripted ball (stop 38).
+    # Probed alike, the first sweep's runs from scratch (inf, 0, 10, 20, 40, 80; 300k steps;
+    # the files at commit 7973ed5) keep the hazard clause more often (docs/data.md section 7).
     "BallReach": Sweep((math.inf, 0.0, 10.0, 20.0, 40.0), 200_000, 40_000, pid=FSRL_PID, export_every=1,
                        clone_episodes=40, init_log_std=-1.0),
     # CarReach's puddles wall off the straight line between its goals: from scratch no run
