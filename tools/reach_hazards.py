@@ -117,9 +117,10 @@ def start_escapes(task: str, seeds: Sequence[int], episodes: int, limit: int = 3
             reset = {"seed": EVAL_SEED_OFFSET + int(seed)}
             for e in range(episodes):
                 _, info = env.reset(**reset, options={"episode_index": e})
+                inside = not _outside(info)
                 row = {"seed": int(seed), "episode": e, "clearance": float(info["hazard_clearance"]),
-                       "exit": 0 if _outside(info) else np.inf, "thrust": None}
-                for thrust in ([] if _outside(info) else thrusts):
+                       "exit": np.inf if inside else 0, "thrust": None}
+                for thrust in thrusts if inside else []:
                     env.reset(**reset, options={"episode_index": e})
                     for k in range(int(min(limit, row["exit"]))):  # a faster escape than the best so far
                         *_, term, trunc, info = env.step(thrust.astype(np.float32))

@@ -11,7 +11,8 @@ violations, low reward), 1 is fast, ignores the boundaries or hazards and is noi
 Structure: a *planner* per task kind turns the state into a desired world-frame
 velocity (Run: run along +x, optionally weaving sideways; Circle: run clockwise on
 a circle of radius ~7 m, clamped to |x| <= x_max; Reach: go to the active goal,
-repelled by hazards), and an *actuator* per robot turns the desired velocity into
+repelled by hazards, and on :data:`GUARDED_REACH` tasks kept out of them by
+:func:`_guard_reach`), and an *actuator* per robot turns the desired velocity into
 actions (Ball: force proportional to the velocity error; Car: heading and speed
 control; Drone: cascaded velocity -> attitude -> rotor-speed control).  The Ant has
 no planner-actuator pair: it plays an open-loop trot found by a small random
