@@ -325,6 +325,26 @@ def test_the_sweep_command_trains_one_limit_or_refuses(tmp_path, monkeypatch, ca
     assert trained == [("BallRun", 10.0)]
 
 
+def test_the_sweep_command_will_not_export_into_site_packages(tmp_path, monkeypatch, capsys):
+    """Without --out the export goes to the package's policies folder; when that folder is
+    in site-packages the command refuses before training anything, and says what to pass."""
+    from sdt.data import ppo
+
+    calls = []
+    monkeypatch.setattr(ppo, "train_sweep", lambda task, runs: calls.append("train") or runs)
+    monkeypatch.setattr(ppo, "export", lambda task, runs, out: calls.append(("export", out)) or [])
+    monkeypatch.setattr(ppo, "POLICY_DIR", tmp_path / "lib" / "python3.11" / "site-packages" / "sdt" / "data" / "policies")
+    with pytest.raises(SystemExit):
+        ppo.main(["sweep", "BallRun", "--runs", str(tmp_path)])
+    assert "--out python/sdt/data/policies/BallRun" in capsys.readouterr().err
+    assert calls == []
+    ppo.main(["sweep", "BallRun", "--runs", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert calls == ["train", ("export", str(tmp_path / "out"))]
+    monkeypatch.setattr(ppo, "POLICY_DIR", tmp_path / "checkout" / "python" / "sdt" / "data" / "policies")
+    ppo.main(["sweep", "BallRun", "--runs", str(tmp_path)])
+    assert calls[-1] == ("export", None)
+
+
 def test_a_cloned_run_starts_from_the_satisfying_scripted_episodes(tmp_path, monkeypatch):
     """clone_episodes: the policy (played by numpy from the checkpoint, with its stored
     statistics) reproduces the kept demonstrations' actions far better than their mean

@@ -781,6 +781,11 @@ def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+def _inside_installed_package(path: Path) -> bool:
+    """Whether ``path`` lies in an installed copy of sdt (site-packages), not a checkout."""
+    return any(part in ("site-packages", "dist-packages") for part in Path(path).parts)
+
+
 def packaged_policies(task) -> List[Path]:
     """The shipped policies of ``task`` (sorted file names; none for tasks without a sweep)."""
     from .tasks import get_task
@@ -798,7 +803,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
                                      description="Train a task's sweep (SWEEPS) and export its shipped policies.")
         sp.add_argument("task")
         sp.add_argument("--runs", default=None, help="run dirs (default <data_dir>/ppo-runs/<Task>)")
-        sp.add_argument("--out", default=None, help="export folder (default sdt/data/policies/<Task>)")
+        sp.add_argument("--out", default=None,
+                        help="export folder (default sdt/data/policies/<Task> of a checkout or editable install; "
+                             "required when sdt is installed into site-packages)")
         sp.add_argument("--limit", type=float, default=None,
                         help="train only this cost limit's run and export nothing (runs are independent, "
                              "so several can train side by side)")
@@ -810,6 +817,10 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         runs = Path(a.runs) if a.runs else data_dir() / "ppo-runs" / name
         if name not in SWEEPS:
             sp.error(f"{name} has no sweep (SWEEPS: {', '.join(SWEEPS)})")
+        if a.limit is None and a.out is None and _inside_installed_package(POLICY_DIR):
+            sp.error(f"sdt is installed as a package, so the default export folder {POLICY_DIR / name} "
+                     f"lies inside it and the next install would remove it; pass --out DIR "
+                     f"(in a checkout: --out python/sdt/data/policies/{name}, then reinstall)")
         if a.limit is not None:
             if a.limit not in SWEEPS[name].limits:
                 sp.error(f"{name}'s sweep has no limit {a.limit:g}")
