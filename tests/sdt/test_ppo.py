@@ -333,7 +333,8 @@ def test_the_sweep_command_will_not_export_into_site_packages(tmp_path, monkeypa
     calls = []
     monkeypatch.setattr(ppo, "train_sweep", lambda task, runs: calls.append("train") or runs)
     monkeypatch.setattr(ppo, "export", lambda task, runs, out: calls.append(("export", out)) or [])
-    monkeypatch.setattr(ppo, "POLICY_DIR", tmp_path / "lib" / "python3.11" / "site-packages" / "sdt" / "data" / "policies")
+    installed = tmp_path / "lib" / "python3.11" / "site-packages" / "sdt" / "data" / "policies"
+    monkeypatch.setattr(ppo, "POLICY_DIR", installed)
     with pytest.raises(SystemExit):
         ppo.main(["sweep", "BallRun", "--runs", str(tmp_path)])
     assert "--out python/sdt/data/policies/BallRun" in capsys.readouterr().err
