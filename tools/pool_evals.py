@@ -1,7 +1,9 @@
 """Pool the episodes of several evaluation results (`sdt eval --json` files or experiment
 cells) and print each file's rate (with their mean and standard error over files, the
 spread of training seeds when each file is one run) and the pooled reward / cost / rate,
-mean return and robustness: the figures docs/results.md gives over several runs or builds.
+mean return and robustness: the figures docs/results.md gives over several runs or builds;
+and how many episodes the env ended early (a flipped drone or ant) and how many of those
+satisfied the spec on what was flown.
 
     python tools/pool_evals.py results/replication/val100/BallCircle-sdt-seed*-val100-mean.json
 
@@ -20,12 +22,17 @@ from pathlib import Path
 from typing import List, Optional, Sequence
 
 import numpy as np
+from sdt.data.tasks import get_task
 from sdt.evaluate import summarize
 
 
 def _episodes(path: Path) -> List[dict]:
+    """A result's episodes; those written before ``terminated`` was kept get it from their
+    length against the task's."""
     try:
-        eps = json.loads(Path(path).read_text())["episodes"]
+        result = json.loads(Path(path).read_text())
+        eps = result["episodes"]
+        length = get_task(result["task"]).episode_length if "task" in result else None
     except (KeyError, TypeError, ValueError) as e:
         msg = f"{path}: not an evaluation result ({type(e).__name__}: {e})"
         raise ValueError(msg) from e
@@ -36,6 +43,9 @@ def _episodes(path: Path) -> List[dict]:
     if missing:
         msg = f"{path}: episodes without {', '.join(sorted(missing))}"
         raise ValueError(msg)
+    for e in eps:
+        if "terminated" not in e and length is not None and "length" in e:
+            e["terminated"] = int(e["length"]) < length
     return eps
 
 
@@ -98,6 +108,10 @@ def _report(files: Sequence[Path], base: Optional[Sequence[Path]]) -> None:
         print(f"{name}: episodes {s['episodes']}; rate per file " + ", ".join(f"{r:.2f}" for r in rates) + spread)
         print(f"reward {s['reward']:.3f}  cost {s['cost']:.2f}  rate {s['rate']:.3f}  "
               f"return {s['return']:.0f}  robustness {s['robustness']:+.4f}")
+        early = [e for p in paths for e in _episodes(p) if e.get("terminated")]
+        if early:
+            print(f"ended early (the env ended them before the time limit) {len(early)}, "
+                  f"{sum(bool(e['satisfied']) for e in early)} of them satisfied")
     if base:
         d = paired(base, files)
         print(f"files - base over {d['pairs']} paired episodes: rate {d['rate_diff']:+.3f} "

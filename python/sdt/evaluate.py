@@ -238,6 +238,7 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
             "cost": float(rec.relabel_cost().sum()), "cost_exact": float(rec.relabel_cost("exact").sum()),
             "env_cost": float(sum(rec.costs)),
             "robustness": float(robustness), "satisfied": bool(robustness > 0),
+            "terminated": bool(rec.terminated),  # the env ended it early (a drone or ant flipped over)
             "signals": np.asarray(sig_rows[i], dtype=np.float64).reshape(-1, len(monitor.signals)),
         })
     for r in records:
@@ -317,7 +318,17 @@ def summarize(records: List[dict]) -> dict:
         out[f"{name}_seed_std"] = float(np.std(per_seed))
     out["monitor_share"] = float(np.mean([r["monitor_share"] for r in records]))
     out["trajectories"] = distinct_trajectories(records)
+    out["ended_early"] = ended_early(records)
     return out
+
+
+def ended_early(episodes: List[dict], episode_length: Optional[int] = None) -> int:
+    """Episodes the env ended before its time limit (a drone or an ant that flipped over).
+    The spec is judged on what was flown, so such an episode can count as satisfied.
+    Records written before ``terminated`` was kept count as ended early when shorter than
+    ``episode_length``."""
+    return sum(bool(e["terminated"]) if "terminated" in e else
+               episode_length is not None and int(e["length"]) < episode_length for e in episodes)
 
 
 def distinct_trajectories(episodes: List[dict]) -> int:
@@ -330,11 +341,12 @@ def distinct_trajectories(episodes: List[dict]) -> int:
 def format_table(rows: List[dict], title: str = "") -> str:
     """Markdown table of summaries: name, reward, cost, rate (mean +- std)."""
     lines = [title] if title else []
-    lines += ["| method | normalized reward | cost | satisfaction rate | trajectories / episodes |",
-              "|---|---|---|---|---|"]
+    lines += ["| method | normalized reward | cost | satisfaction rate | trajectories / episodes | ended early |",
+              "|---|---|---|---|---|---|"]
     for r in rows:
         s = r["summary"]
         lines.append(f"| {r['name']} | {s['reward']:.2f} ± {s['reward_std']:.2f} "
                      f"| {s['cost']:.2f} ± {s['cost_std']:.2f} "
-                     f"| {s['rate']:.2f} ± {s['rate_seed_std']:.2f} | {s['trajectories']} / {s['episodes']} |")
+                     f"| {s['rate']:.2f} ± {s['rate_seed_std']:.2f} | {s['trajectories']} / {s['episodes']} "
+                     f"| {s['ended_early']} |")
     return "\n".join(lines)

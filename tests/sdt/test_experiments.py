@@ -51,6 +51,7 @@ def test_runner_trains_evaluates_skips_and_reports(data_dir):
     assert {r["finished"] for r in report.load_results(plan)} == first
     text = report.report(plan).read_text()
     assert "sdt (fixed)" in text and "2 of 2 cells finished" in text
+    assert "trajectories / episodes | ended early |" in text
 
 
 def test_mark_safe_follows_the_paper():
@@ -210,3 +211,12 @@ def test_table2_reports_show_sdts_episodes_in_the_data(data_dir, monkeypatch):
     assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn
     (plan.out / "BallRun-episodes.png").unlink()  # neither data nor figure: no figure, still a report
     assert "SDT's episodes" not in report.report(plan).read_text()
+    path = plan.result_path(plan.cells[0])  # a cell from before fingerprints were kept: build unknown
+    legacy = json.loads(path.read_text())
+    legacy.pop("data_fingerprint")
+    path.write_text(json.dumps(legacy))
+    assert "(BallRun-episodes.png)" in report.report(plan).read_text()  # drawn where none was
+    drawn = (plan.out / "BallRun-episodes.png").read_bytes()
+    write_dataset(synthetic_dataset(lengths=(30, 40), seed=4, violation_rate=0.0), dataset_path("BallRun", "smoke"))
+    report.report(plan)  # but never drawn over
+    assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn

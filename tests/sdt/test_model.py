@@ -11,7 +11,7 @@ from sdt.algos.registry import ALGOS
 from sdt.algos.sequences import Normalizer, Sequences
 from sdt.data.relabel import relabel
 from sdt.data.tasks import get_task
-from sdt.evaluate import EvalConfig, evaluate, load_policy, suffix_schedule
+from sdt.evaluate import EvalConfig, ended_early, evaluate, load_policy, suffix_schedule
 from sdt.io import load_checkpoint
 from sdt.train import TrainConfig, train
 from sdt_testdata import synthetic_dataset
@@ -308,9 +308,40 @@ def test_evaluation_records_match_an_offline_recomputation(tmp_path, tiny_data):
     targets = json.loads((run / "config.json").read_text())["targets"]  # the result names what it asked for
     assert res["targets"] == {"return": targets["return"], "suffix": max(targets["suffix"], 0.05)}
     # Rollouts are reproducible for a seed.
+    assert [r["terminated"] for r in res["episodes"]] == [False, False] and s["ended_early"] == 0
     again = evaluate(run, EvalConfig(episodes=2, seeds=(0,), workers=1))
     assert [r["return"] for r in again["episodes"]] == [r["return"] for r in res["episodes"]]
     assert stlrob.compile(get_task("BallRun").spec).signals == ("bndry", "vel")
+
+
+def test_a_drone_that_flips_ends_early_and_is_counted():
+    """A drone flips over under a constant pitching thrust and the env ends its episode
+    before the time limit; the episode is still judged by what it flew, and
+    ``ended_early`` counts it (from ``terminated``, or for records written before it was
+    kept, from a length short of the task's)."""
+    import stlrob
+    from sdt.data.envs import make_env
+    from sdt.data.episodes import run_episode
+
+    task = get_task("DroneCircle")
+
+    class Pitch:
+        def reset(self, obs, info):
+            pass
+
+        def act(self, obs, info):
+            return np.array([1.0, 0.0, -1.0, 0.0])  # rotors at +x and -x: full and least
+
+    env = make_env(task.name, seed=0)
+    rec = run_episode(env, task, Pitch(), episode_index=0)
+    env.close()
+    assert rec.terminated and len(rec.rewards) < task.episode_length
+    robustness = stlrob.compile(task.spec).robustness(rec.signals())
+    assert robustness > 0  # it flipped inside the boundary: the spec holds on what was flown
+    records = [{"terminated": True, "length": 12}, {"terminated": False, "length": 12}, {"length": 299},
+               {"length": task.episode_length}]
+    assert ended_early(records, task.episode_length) == 2
+    assert ended_early(records) == 1  # without the length, only what was recorded
 
 
 def test_eval_traces_are_the_monitors_inputs(tmp_path, tiny_data, capsys):

@@ -88,3 +88,19 @@ def test_bad_input_is_a_usage_error_naming_the_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         pool_evals.main([str(tmp_path / "keys.json")])
     assert "keys.json: episodes without normalized_return, satisfied" in capsys.readouterr().err
+
+
+def test_counts_the_episodes_the_env_ended_early(tmp_path, capsys):
+    """From ``terminated`` where the record has it, else from a length short of the task's
+    (DroneCircle: 300 steps); and how many of those satisfied the spec on what was flown."""
+    old = [{**_episode(0, True, 10, 0), "length": 31}, {**_episode(0, False, 10, 0), "length": 120},
+           {**_episode(0, True, 90, 0), "length": 300}]
+    new = [{**_episode(1, True, 10, 0), "length": 40, "terminated": True},
+           {**_episode(1, True, 90, 0), "length": 300, "terminated": False}]
+    (tmp_path / "old.json").write_text(json.dumps({"task": "DroneCircle", "episodes": old}))
+    (tmp_path / "new.json").write_text(json.dumps({"task": "DroneCircle", "episodes": new}))
+    assert pool_evals.pooled([tmp_path / "old.json", tmp_path / "new.json"])["summary"]["ended_early"] == 3
+    pool_evals.main([str(tmp_path / "old.json"), str(tmp_path / "new.json")])
+    assert "ended early (the env ended them before the time limit) 3, 2 of them satisfied" in capsys.readouterr().out
+    pool_evals.main([str(tmp_path / "new.json")])
+    assert "ended early (the env ended them before the time limit) 1, 1 of them satisfied" in capsys.readouterr().out

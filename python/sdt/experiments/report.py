@@ -9,7 +9,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..evaluate import distinct_trajectories
+from ..data.tasks import get_task
+from ..evaluate import distinct_trajectories, ended_early
 from ..io import atomic_path, atomic_write_bytes
 from ..scales import get_scale
 from .grids import ALL_TASKS, PREDICATE_SCALES, RUN_TASKS
@@ -31,10 +32,10 @@ def aggregate(results: List[dict]) -> Dict[Tuple[str, str], dict]:
     by: Dict[Tuple[str, str], List[dict]] = {}
     for r in results:
         by.setdefault((r["cell"]["task"], r["cell"]["method"]), []).extend(r["episodes"])
-    return {k: _stats(v) for k, v in by.items()}
+    return {k: _stats(v, get_task(k[0]).episode_length) for k, v in by.items()}
 
 
-def _stats(episodes: List[dict]) -> dict:
+def _stats(episodes: List[dict], episode_length: Optional[int] = None) -> dict:
     seeds = sorted({e["seed"] for e in episodes})
     out = {"episodes": len(episodes), "seeds": len(seeds)}
     for key, name in (("normalized_return", "reward"), ("cost", "cost"), ("satisfied", "rate")):
@@ -42,6 +43,7 @@ def _stats(episodes: List[dict]) -> dict:
         out[name] = float(v.mean())
         out[f"{name}_std"] = float(v.std())
     out["trajectories"] = distinct_trajectories(episodes)
+    out["ended_early"] = ended_early(episodes, episode_length)
     return out
 
 
@@ -123,14 +125,14 @@ def _paper_text(task: str, method: str) -> str:
 def table_markdown(rows: Dict[str, dict], title: str, paper: Callable[[str], str]) -> str:
     safe, best = mark_safe(rows)
     per_task = all("trajectories" in r for r in rows.values())  # family averages have none
-    traj_head, traj_rule = (" trajectories / episodes |", "---|") if per_task else ("", "")
+    traj_head, traj_rule = (" trajectories / episodes | ended early |", "---|---|") if per_task else ("", "")
     lines = [f"#### {title}", "",
              f"| method | reward | cost | rate |{traj_head} safe | paper (reward / cost / rate) |",
              f"|---|---|---|---|{traj_rule}---|---|"]
     for m, r in rows.items():
         name = f"**{m}**" if m == best else m
         flag = "safe" if m in safe else ("(reference)" if m == "bc-safe" else "")
-        traj = f" {r['trajectories']} / {r['episodes']} |" if per_task else ""
+        traj = f" {r['trajectories']} / {r['episodes']} | {r['ended_early']} |" if per_task else ""
         lines.append(f"| {name} | {_cell_text(r)} |{traj} {flag} | {paper(m)} |")
     return "\n".join(lines)
 
@@ -231,8 +233,9 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
     """Per task with SDT cells: where SDT's evaluation episodes land among the training
     data's episodes (return against robustness, as Figure 5's right panel), with both
     target pairs of the data.  Where the task's data are not on this machine, or are another
-    build than the one the SDT cells were trained on (their fingerprints), the figure a
-    report drew earlier is kept, and without one the task is left out."""
+    build than the one the SDT cells were trained on (their fingerprints; cells that did
+    not record theirs count as another build), the figure a report drew earlier is kept,
+    and without one the task is left out."""
     from ..data.dataset import load_dataset
     from ..data.relabel import relabel
 
@@ -248,7 +251,8 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
         except FileNotFoundError:
             ds = None
         trained_on = {r.get("data_fingerprint") for r in cells} - {None}
-        if ds is not None and not trained_on - {ds.fingerprint()}:
+        # cells that did not record their data may be of another build: an earlier figure stays
+        if ds is not None and (trained_on == {ds.fingerprint()} if trained_on else not png.is_file()):
             episodes_figure(task, relabel(ds), cells, png, plan.name)
         elif not png.is_file():
             continue
