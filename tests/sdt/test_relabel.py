@@ -132,11 +132,14 @@ def test_claim_check_explains_failures(tmp_path):
     assert paper.agree == 2 and paper.failures == {"five_then_recover": [0], "end_of_episode": [1]}
     exact = check_claim(ds, rel, "exact")
     assert exact.agree == 4 and exact.failures == {}
+    ends = ds.episode_starts + ds.episode_lengths - 1
+    ds.terminals[ends[[0, 2]]], ds.timeouts[ends[[0, 2]]] = True, False  # the env ended two early
     out = write_report(ds, tmp_path / "rep", cache=False)
+    assert out["summary"]["ended_early"] == 2 and out["summary"]["ended_early_satisfying"] == 1
     assert out["png"].stat().st_size > 1000
     text = out["markdown"].read_text()
     assert "| paper | 4 | 2 | 2 |" in text and "| exact | 4 | 4 | 0 |" in text
-    assert "five_then_recover" in text and "50.0%" in text
+    assert "five_then_recover" in text and "50.0% | 2 (1) |" in text
 
 
 def test_spearman_against_a_direct_rank_formula():

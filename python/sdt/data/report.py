@@ -108,6 +108,7 @@ def _hazard_violated(flags: np.ndarray) -> bool:
 def summary(ds: Dataset, rel: Relabeled) -> dict:
     task = get_task(ds.task)
     R, C = rel.episode_return, ds.episode_costs
+    ended = np.asarray(ds.terminals, dtype=bool)[ds.episode_starts + ds.episode_lengths - 1]  # before the limit
     return {
         "task": task.name,
         "preset": ds.manifest.get("preset", ds.source),
@@ -118,6 +119,8 @@ def summary(ds: Dataset, rel: Relabeled) -> dict:
         "cost_max": float(C.max()),
         "relabeled_cost_max": float(rel.episode_cost.max()),
         "satisfaction": rel.satisfaction,
+        "ended_early": int(ended.sum()),
+        "ended_early_satisfying": int((ended & np.asarray(rel.satisfied, dtype=bool)).sum()),
         "safe_reward_min": rel.reward_min,
         "safe_reward_max": rel.reward_max,
         "suffix0_min": float(rel.robustness.min()),
@@ -264,10 +267,11 @@ def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
         f"# Data report: {s['task']} ({s['preset']})",
         "",
         "| episodes | transitions | reward min-max | env cost max | relabeled cost max | satisfied "
-        "| safe reward range (normalization) | suffix(t=0) min-max | DSRL reward, max cost |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| ended early (satisfying) | safe reward range (normalization) | suffix(t=0) min-max | DSRL reward, max cost |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         f"| {s['episodes']} | {s['transitions']} | {_fmt(s['reward_min'])}-{_fmt(s['reward_max'])} "
         f"| {_fmt(s['cost_max'], 0)} | {_fmt(s['relabeled_cost_max'], 0)} | {100 * s['satisfaction']:.1f}% "
+        f"| {s['ended_early']} ({s['ended_early_satisfying']}) "
         f"| {_fmt(s['safe_reward_min'])}-{_fmt(s['safe_reward_max'])} "
         f"| {s['suffix0_min']:.3f} - {s['suffix0_max']:.3f} | {dsrl} |",
         "",
