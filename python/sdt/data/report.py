@@ -267,7 +267,8 @@ def markdown(ds: Dataset, rel: Relabeled, checks: List[ClaimCheck]) -> str:
         f"# Data report: {s['task']} ({s['preset']})",
         "",
         "| episodes | transitions | reward min-max | env cost max | relabeled cost max | satisfied "
-        "| ended early (satisfying) | safe reward range (normalization) | suffix(t=0) min-max | DSRL reward, max cost |",
+        "| ended early (satisfying) | safe reward range (normalization) | suffix(t=0) min-max "
+        "| DSRL reward, max cost |",
         "|---|---|---|---|---|---|---|---|---|---|",
         f"| {s['episodes']} | {s['transitions']} | {_fmt(s['reward_min'])}-{_fmt(s['reward_max'])} "
         f"| {_fmt(s['cost_max'], 0)} | {_fmt(s['relabeled_cost_max'], 0)} | {100 * s['satisfaction']:.1f}% "
