@@ -300,7 +300,7 @@ def periodic_eval(episodes: int = 4) -> Callable[[Path], Dict[str, float]]:
     def run_eval(run: Path) -> Dict[str, float]:
         cfg = EvalConfig(episodes=episodes, seeds=(VALIDATION_SEED,), workers=1)
         s = evaluate(run, cfg, progress=False)["summary"]
-        return {k: s[k] for k in ("reward", "cost", "rate", "robustness")}
+        return {k: s[k] for k in ("reward", "cost", "rate", "robustness", "ended_early")}
 
     return run_eval
 

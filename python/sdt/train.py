@@ -21,7 +21,7 @@ from .algos.registry import ALGOS, build_learner, get_algo
 from .algos.sequences import Normalizer, Sequences, robustness_weights
 from .config import arg
 from .data.relabel import data_targets, margin_targets
-from .io import atomic_torch_save, atomic_write_bytes, load_checkpoint
+from .io import atomic_path, atomic_torch_save, atomic_write_bytes, load_checkpoint
 from .scales import get_scale
 
 
@@ -225,10 +225,20 @@ def safe_suffix_stats(rl, ds) -> dict:
 
 
 def _append_csv(path: Path, row: dict) -> None:
-    new = not path.is_file()
+    """Append ``row``; a file whose header lacks one of its keys (a run resumed across an
+    upgrade) is first rewritten, atomically, under the union of the two headers."""
+    header = path.read_text().partition("\n")[0].split(",") if path.is_file() else []
+    if header and not set(row) <= set(header):
+        rows = list(csv.DictReader(path.read_text().splitlines()))
+        fields = list(dict.fromkeys([*header, *row]))
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(rows)
+        header = fields
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
+        w = csv.DictWriter(f, fieldnames=header or list(row), restval="")
+        if not header:
             w.writeheader()
         w.writerow(row)
 

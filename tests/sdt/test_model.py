@@ -464,3 +464,21 @@ def test_periodic_evaluation_is_logged(tmp_path, tiny_data):
     rows = list(csv.DictReader((run / "evals.csv").read_text().splitlines()))
     assert [int(r["step"]) for r in rows] == [2, 4]
     assert all(0.0 <= float(r["rate"]) <= 1.0 for r in rows)
+    assert [r["ended_early"] for r in rows] == ["0", "0"]  # BallRun's balls never end early
+
+
+def test_a_log_gains_a_column_without_losing_its_rows(tmp_path):
+    """A run resumed across an upgrade that logs one more key: the earlier rows are kept
+    under the widened header, with the new column empty."""
+    import csv
+
+    from sdt.train import _append_csv
+
+    log = tmp_path / "evals.csv"
+    _append_csv(log, {"step": 2, "rate": 0.5})
+    _append_csv(log, {"step": 4, "rate": 0.25})
+    _append_csv(log, {"step": 6, "rate": 1.0, "ended_early": 3})
+    _append_csv(log, {"step": 8, "rate": 0.0, "ended_early": 0})
+    rows = list(csv.DictReader(log.read_text().splitlines()))
+    assert [(r["step"], r["rate"], r["ended_early"]) for r in rows] == [
+        ("2", "0.5", ""), ("4", "0.25", ""), ("6", "1.0", "3"), ("8", "0.0", "0")]
