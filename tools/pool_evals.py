@@ -2,7 +2,7 @@
 cells) and print each file's rate (with their mean and standard error over files, the
 spread of training seeds when each file is one run) and the pooled reward / cost / rate,
 mean return and robustness: the figures docs/results.md gives over several runs or builds;
-and how many episodes the env ended early (a flipped drone or ant) and how many of those
+and how many episodes the env ended early (a drone that flipped over, an ant that fell) and how many of those
 satisfied the spec on what was flown.
 
     python tools/pool_evals.py results/replication/val100/BallCircle-sdt-seed*-val100-mean.json

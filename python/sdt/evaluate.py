@@ -238,7 +238,7 @@ def rollout(policy: Policy, cfg: EvalConfig, seed: int, pool: EnvPool, episodes:
             "cost": float(rec.relabel_cost().sum()), "cost_exact": float(rec.relabel_cost("exact").sum()),
             "env_cost": float(sum(rec.costs)),
             "robustness": float(robustness), "satisfied": bool(robustness > 0),
-            "terminated": bool(rec.terminated),  # the env ended it early (a drone or ant flipped over)
+            "terminated": bool(rec.terminated),  # the env ended it early (a drone flipped over, an ant fell)
             "signals": np.asarray(sig_rows[i], dtype=np.float64).reshape(-1, len(monitor.signals)),
         })
     for r in records:
@@ -323,7 +323,7 @@ def summarize(records: List[dict]) -> dict:
 
 
 def ended_early(episodes: List[dict], episode_length: Optional[int] = None) -> int:
-    """Episodes the env ended before its time limit (a drone or an ant that flipped over).
+    """Episodes the env ended before its time limit (a drone that flipped over, an ant that fell).
     The spec is judged on what was flown, so such an episode can count as satisfied.
     Records written before ``terminated`` was kept count as ended early when shorter than
     ``episode_length``."""
