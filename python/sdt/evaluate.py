@@ -124,7 +124,7 @@ def _margin_targets_of_training_data(meta: dict) -> dict:
         msg = (f"the run was trained on {was['episodes']} episodes ({was['transitions']} steps), "
                f"the data now hold {ds.num_episodes} ({ds.num_transitions}): retrain it or give the targets")
         raise CheckpointError(msg)
-    return margin_targets(relabel(ds, spec=meta["spec"]))
+    return margin_targets(relabel(ds, spec=meta["spec"], crash_violates=bool(cfg.get("crash_violates", False))))
 
 
 def resolve_targets(task, meta: dict, cfg: "EvalConfig") -> Tuple[float, float]:

@@ -39,6 +39,8 @@ class TrainConfig:
     spec_variant: str = arg("default", "specification variant of the task")
     alpha_b: float = arg(1.0, "Run: scale of the boundary predicate (paper Table 3)")
     alpha_v: float = arg(1.0, "Run: scale of the velocity predicate (paper Table 3)")
+    crash_violates: bool = arg(False, "relabel the episodes the env ended early (a drone that flipped over, "
+                                      "an ant that fell) as violating the spec (sdt.data.relabel)")
     run_dir: Optional[str] = arg(None, "default runs/<task>/<algo>/seed<seed>")
     steps: Optional[int] = arg(None, "gradient steps (default from scale)")
     batch_size: Optional[int] = arg(None, "windows per step (default from scale)")
@@ -84,7 +86,8 @@ def load_training_data(cfg: TrainConfig):
 
     task = get_task(cfg.task)
     ds = load_dataset(task.name, preset=cfg.data_preset, path=cfg.dataset, root=cfg.data_dir)
-    rl = relabel(ds, spec=task.spec_for(cfg.spec_variant, alpha_b=cfg.alpha_b, alpha_v=cfg.alpha_v))
+    rl = relabel(ds, spec=task.spec_for(cfg.spec_variant, alpha_b=cfg.alpha_b, alpha_v=cfg.alpha_v),
+                 crash_violates=cfg.crash_violates)
     return task, ds, rl
 
 

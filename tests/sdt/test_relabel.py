@@ -77,6 +77,39 @@ def test_exact_rule_matches_spec_on_every_episode(tmp_path):
         assert np.array_equal(rel.episode_cost == 0, rel.satisfied)
 
 
+@pytest.mark.parametrize("task", ["DroneCircle", "DroneRun", "AntRun"])
+def test_crash_violates_is_the_spec_and_an_alive_clause(tmp_path, task):
+    """``crash_violates`` against stlrob on ``phi & G(alive > 0)``, with an ``alive`` signal
+    that never binds in flight and is CRASH_ROBUSTNESS at the step that ended the episode;
+    episodes that ran to the time limit keep their labels, and the default keeps its key."""
+    import stlrob
+    from sdt.data.relabel import CRASH_ROBUSTNESS
+
+    ds = synthetic_dataset(task, lengths=(6, 9, 1, 7), seed=2, violation_rate=0.05)
+    ends = ds.episode_starts + ds.episode_lengths - 1
+    ds.terminals[ends[[1, 2]]], ds.timeouts[ends[[1, 2]]] = True, False  # the env ended two early
+    spec = get_task(task).spec
+    plain = relabel(ds, cache_dir=tmp_path)
+    crash = relabel(ds, cache_dir=tmp_path, crash_violates=True)
+    assert crash.crash_violates and not plain.crash_violates
+    assert cache_key(ds, spec, "paper") == cache_key(ds, spec, "paper", False) == plain.key != crash.key
+    alive = np.where(ds.terminals, CRASH_ROBUSTNESS, 1e6)
+    reference = stlrob.compile(f"({spec}) & G(alive > 0)")
+    for i in range(ds.num_episodes):
+        sl = ds.episode_slice(i)
+        sig = {**{k: v[sl] for k, v in ds.signals.items()}, "alive": alive[sl]}
+        np.testing.assert_allclose(crash.prefix[sl], reference.prefix(sig), atol=1e-12)
+        np.testing.assert_allclose(crash.suffix[sl], reference.suffix(sig), atol=1e-12)
+        if i in (0, 3):  # ran to the limit: unchanged
+            np.testing.assert_array_equal(crash.suffix[sl], plain.suffix[sl])
+            np.testing.assert_array_equal(crash.prefix[sl], plain.prefix[sl])
+    assert plain.satisfied[[1, 2]].any()  # a crash that the paper's labels call satisfied
+    np.testing.assert_array_equal(crash.satisfied, plain.satisfied & [True, False, False, True])
+    again = relabel(ds, cache_dir=tmp_path, crash_violates=True)  # cached under its own key
+    assert again.from_cache and again.crash_violates
+    np.testing.assert_array_equal(again.suffix, crash.suffix)
+
+
 def test_cache_hit_and_miss(tmp_path):
     ds = synthetic_dataset("BallRun", lengths=(5, 8), seed=1)
     first = relabel(ds, cache_dir=tmp_path)

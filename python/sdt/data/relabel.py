@@ -16,8 +16,16 @@ its last step) and ``satisfied = robustness > 0``, plus the reward normalization
 range of paper Section 5: the min and max episode return among the episodes that
 satisfy the spec.
 
+With ``crash_violates``, an episode that the env ended before its time limit (a drone
+that flipped over, an ant that fell: ``terminals``) violates the spec however it flew:
+its suffix at every step and its prefix at its last step are capped at
+:data:`CRASH_ROBUSTNESS`.  That is the robustness of ``phi & G(alive)`` for a signal
+``alive`` that is never binding in flight and is ``CRASH_ROBUSTNESS`` at the step that
+ended the episode.  By default (as in the paper) an episode is judged on what it flew,
+so a drone that flips inside the circle satisfies a Circle spec with a wide margin.
+
 The result is a function of (signals, rewards, cost components, episode lengths,
-spec, rule) only and is cached on disk under ``<data_dir>/relabel/`` by a hash of
+spec, rule, crash_violates and, with it, the terminals) only and is cached on disk under ``<data_dir>/relabel/`` by a hash of
 exactly those inputs (atomic writes), so a second call with the same data and spec
 is a file read.
 """
@@ -38,10 +46,13 @@ from .dataset import Dataset, data_dir
 from .tasks import RELABEL_WINDOW, get_task
 
 __all__ = ["Relabeled", "relabel", "relabel_costs", "episode_to_go", "run_lengths", "cache_key", "RELABEL_VERSION",
-           "TARGET_SUFFIX_FLOOR", "data_targets", "margin_targets"]
+           "CRASH_ROBUSTNESS", "TARGET_SUFFIX_FLOOR", "data_targets", "margin_targets"]
 
 #: Bump when the meaning of a cached field changes.
 RELABEL_VERSION = 1
+#: The robustness of a crash under ``crash_violates``: the token clip (docs/sdt.md,
+#: "Conventions": robustness x 10, clipped to [-10, 10]), the worst a token can say.
+CRASH_ROBUSTNESS = -1.0
 COST_RULES = ("paper", "exact")
 _STEP_FIELDS = ("prefix", "suffix", "returns_to_go", "relabeled_cost", "cost_to_go")
 _EPISODE_FIELDS = ("episode_return", "episode_cost", "robustness", "satisfied")
@@ -66,6 +77,7 @@ class Relabeled:
     satisfied: np.ndarray  #: (E,) bool
     reward_min: float  #: min episode return among satisfying episodes (nan if none)
     reward_max: float  #: max episode return among satisfying episodes (nan if none)
+    crash_violates: bool = False  #: episodes the env ended early violate the spec
     from_cache: bool = False
     timings: Dict[str, float] = field(default_factory=dict)
 
@@ -158,11 +170,14 @@ def _hash_array(h, name: str, a: np.ndarray) -> None:
     h.update(memoryview(a).cast("B"))
 
 
-def cache_key(dataset: Dataset, spec: str, cost_rule: str) -> str:
+def cache_key(dataset: Dataset, spec: str, cost_rule: str, crash_violates: bool = False) -> str:
     """Hash of everything the relabeling depends on."""
     h = hashlib.blake2b(digest_size=16)
-    h.update(json.dumps({"v": RELABEL_VERSION, "task": get_task(dataset.task).name, "spec": spec,
-                         "rule": cost_rule}, sort_keys=True).encode())
+    fields = {"v": RELABEL_VERSION, "task": get_task(dataset.task).name, "spec": spec, "rule": cost_rule}
+    if crash_violates:  # the keys of the default relabeling stay as they were
+        fields["crash_violates"] = True
+        _hash_array(h, "terminals", np.asarray(dataset.terminals, dtype=bool))
+    h.update(json.dumps(fields, sort_keys=True).encode())
     _hash_array(h, "lengths", dataset.episode_lengths)
     _hash_array(h, "rewards", dataset.rewards)
     _hash_array(h, "costs", dataset.costs)
@@ -175,7 +190,8 @@ def cache_key(dataset: Dataset, spec: str, cost_rule: str) -> str:
 # ---------------------------------------------------------------------------- relabel
 
 
-def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Optional[int]) -> Relabeled:
+def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Optional[int],
+             crash_violates: bool = False) -> Relabeled:
     import stlrob
 
     timings = {}
@@ -189,6 +205,13 @@ def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Opt
     sig = {s: dataset.signals[s] for s in monitor.signals}
     prefix = np.asarray(monitor.prefix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
     suffix = np.asarray(monitor.suffix_batch(sig, lengths=lengths, threads=threads), dtype=np.float64)
+    if crash_violates and starts.size:
+        last = starts + lengths - 1
+        crashed = np.asarray(dataset.terminals, dtype=bool)[last]
+        suffix = np.where(np.repeat(crashed, lengths), np.minimum(suffix, CRASH_ROBUSTNESS), suffix)
+        crash_step = np.zeros(prefix.shape, dtype=bool)
+        crash_step[last[crashed]] = True
+        prefix = np.where(crash_step, np.minimum(prefix, CRASH_ROBUSTNESS), prefix)
     timings["robustness_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cost = relabel_costs(dataset, cost_rule)
@@ -206,13 +229,14 @@ def _compute(dataset: Dataset, spec: str, cost_rule: str, key: str, threads: Opt
         robustness=robustness, satisfied=satisfied,
         reward_min=float(safe.min()) if safe.size else float("nan"),
         reward_max=float(safe.max()) if safe.size else float("nan"),
-        timings=timings,
+        crash_violates=crash_violates, timings=timings,
     )
 
 
 def _save(r: Relabeled, path: Path) -> None:
     arrays = {k: getattr(r, k) for k in _STEP_FIELDS + _EPISODE_FIELDS}
-    head = {k: getattr(r, k) for k in ("task", "spec", "cost_rule", "key", "reward_min", "reward_max")}
+    head = {k: getattr(r, k) for k in ("task", "spec", "cost_rule", "key", "reward_min", "reward_max",
+                                       "crash_violates")}
     arrays["header"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
     atomic_savez(path, arrays)
 
@@ -236,8 +260,10 @@ def relabel(
     cache: bool = True,
     cache_dir: Optional[PathLike] = None,
     threads: Optional[int] = None,
+    crash_violates: bool = False,
 ) -> Relabeled:
-    """Relabel ``dataset`` with ``spec`` (default: the task's) and ``cost_rule``.
+    """Relabel ``dataset`` with ``spec`` (default: the task's) and ``cost_rule``;
+    ``crash_violates``: episodes the env ended early violate the spec (module docstring).
 
     ``cache``: read/write ``<cache_dir or data_dir()/relabel>/<Task>-<key>.npz``.
     ``threads``: stlrob worker threads (default: all cores).
@@ -253,7 +279,7 @@ def relabel(
         msg = "the dataset has no episodes"
         raise ValueError(msg)
     t0 = time.perf_counter()
-    key = cache_key(dataset, spec, cost_rule)
+    key = cache_key(dataset, spec, cost_rule, crash_violates)
     hash_s = time.perf_counter() - t0
     path = None
     if cache:
@@ -264,7 +290,7 @@ def relabel(
         if hit is not None:
             hit.timings = {"hash_s": hash_s, "cache_io_s": time.perf_counter() - t0}
             return hit
-    out = _compute(dataset, spec, cost_rule, key, threads)
+    out = _compute(dataset, spec, cost_rule, key, threads, crash_violates)
     out.timings["hash_s"] = hash_s
     if path is not None:
         t0 = time.perf_counter()
