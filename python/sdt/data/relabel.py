@@ -21,13 +21,13 @@ that flipped over, an ant that fell: ``terminals``) violates the spec however it
 its suffix at every step and its prefix at its last step are capped at
 :data:`CRASH_ROBUSTNESS`.  That is the robustness of ``phi & G(alive)`` for a signal
 ``alive`` that is never binding in flight and is ``CRASH_ROBUSTNESS`` at the step that
-ended the episode.  By default (as in the paper) an episode is judged on what it flew,
+ended the episode.  By default (Definition 1 as written) an episode is judged on what it flew,
 so a drone that flips inside the circle satisfies a Circle spec with a wide margin.
 
 The result is a function of (signals, rewards, cost components, episode lengths,
-spec, rule, crash_violates and, with it, the terminals) only and is cached on disk under ``<data_dir>/relabel/`` by a hash of
-exactly those inputs (atomic writes), so a second call with the same data and spec
-is a file read.
+spec, rule, crash_violates and, with it, the terminals) only and is cached on disk
+under ``<data_dir>/relabel/`` by a hash of exactly those inputs (atomic writes), so a
+second call with the same data and spec is a file read.
 """
 
 from __future__ import annotations
