@@ -7,6 +7,7 @@ the metrics log and the run directory are shared.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import time
@@ -39,8 +40,10 @@ class TrainConfig:
     spec_variant: str = arg("default", "specification variant of the task")
     alpha_b: float = arg(1.0, "Run: scale of the boundary predicate (paper Table 3)")
     alpha_v: float = arg(1.0, "Run: scale of the velocity predicate (paper Table 3)")
-    crash_violates: bool = arg(False, "relabel the episodes the env ended early (a drone that flipped over, "
-                                      "an ant that fell) as violating the spec (sdt.data.relabel)")
+    crash_violates: bool = arg(True, "relabel the episodes the env ended early (a drone that flipped over, "
+                                     "an ant that fell) as violating the spec (sdt.data.relabel; chosen on "
+                                     "DroneCircle's validation episodes, docs/results.md)",
+                               action=argparse.BooleanOptionalAction)
     run_dir: Optional[str] = arg(None, "default runs/<task>/<algo>/seed<seed>")
     steps: Optional[int] = arg(None, "gradient steps (default from scale)")
     batch_size: Optional[int] = arg(None, "windows per step (default from scale)")

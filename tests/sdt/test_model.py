@@ -212,6 +212,26 @@ def tiny_data():
     return get_task("BallRun"), ds, relabel(ds, cache=False)
 
 
+def test_training_relabels_crashes_as_violations_by_default(tmp_path, monkeypatch):
+    """`sdt train` relabels the episodes the env ended early as violations unless told
+    `--no-crash-violates`: a drone that flipped inside the circle leaves the satisfying set."""
+    from sdt.cli import build_parser, from_args
+    from sdt.data.dataset import dataset_path, write_dataset
+    from sdt.train import load_training_data
+
+    monkeypatch.setenv("SDT_DATA_DIR", str(tmp_path))  # the relabel cache too
+    ds = synthetic_dataset("DroneCircle", lengths=(12, 8, 15), seed=3, violation_rate=0.0)
+    end = ds.episode_starts[1] + ds.episode_lengths[1] - 1
+    ds.terminals[end], ds.timeouts[end] = True, False  # episode 1 flipped over
+    write_dataset(ds, dataset_path("DroneCircle", "flips"))
+    parse = build_parser().parse_args
+    for argv, satisfied in (([], [True, False, True]), (["--no-crash-violates"], [True, True, True])):
+        args = parse(["train", "DroneCircle", "--data-preset", "flips", *argv])
+        cfg = from_args(TrainConfig, args)
+        _, _, rl = load_training_data(cfg)
+        assert cfg.crash_violates == (not argv) and rl.satisfied.tolist() == satisfied
+
+
 def test_resume_continues_exactly(tmp_path, tiny_data):
     # an interruption at step 6 of 12 (constant rate, so that the 6-step run has the same
     # schedule; a decay is anchored at the last step: the test below resumes into one)
