@@ -215,8 +215,8 @@ def test_table2_reports_show_sdts_episodes_in_the_data(data_dir, monkeypatch):
     legacy = json.loads(path.read_text())
     legacy.pop("data_fingerprint")
     path.write_text(json.dumps(legacy))
-    assert "(BallRun-episodes.png)" in report.report(plan).read_text()  # drawn where none was
-    drawn = (plan.out / "BallRun-episodes.png").read_bytes()
     write_dataset(synthetic_dataset(lengths=(30, 40), seed=4, violation_rate=0.0), dataset_path("BallRun", "smoke"))
-    report.report(plan)  # but never drawn over
+    assert "SDT's episodes" not in report.report(plan).read_text()  # not drawn over data it may not be of
+    (plan.out / "BallRun-episodes.png").write_bytes(drawn)  # an earlier figure of it stays
+    assert "(BallRun-episodes.png)" in report.report(plan).read_text()
     assert (plan.out / "BallRun-episodes.png").read_bytes() == drawn

@@ -251,8 +251,8 @@ def _episode_figures(plan: Plan, results: List[dict]) -> List[str]:
         except FileNotFoundError:
             ds = None
         trained_on = {r.get("data_fingerprint") for r in cells} - {None}
-        # cells that did not record their data may be of another build: an earlier figure stays
-        if ds is not None and (trained_on == {ds.fingerprint()} if trained_on else not png.is_file()):
+        # cells that did not record their data may be of another build: never drawn over these data
+        if ds is not None and trained_on == {ds.fingerprint()}:
             episodes_figure(task, relabel(ds), cells, png, plan.name)
         elif not png.is_file():
             continue
