@@ -233,7 +233,10 @@ def safe_suffix_stats(rl, ds) -> dict:
 def _append_csv(path: Path, row: dict) -> None:
     """Append ``row``; a file whose header lacks one of its keys (a run resumed across an
     upgrade) is first rewritten, atomically, under the union of the two headers."""
-    header = path.read_text().partition("\n")[0].split(",") if path.is_file() else []
+    header = []
+    if path.is_file():
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), [])
     if header and not set(row) <= set(header):
         rows = list(csv.DictReader(path.read_text().splitlines()))
         fields = list(dict.fromkeys([*header, *row]))
