@@ -1,6 +1,7 @@
 """Pool alignment grids (`sdt align ... --out DIR`, DIR/alignment.json) of several runs of
 one task and method over the same grid, and print the grid of the mean rate / achieved
-return / achieved robustness over the runs, with the runs' rates at each point.
+return / achieved robustness over the runs, with the runs' rates at each point and the
+episodes that ended early there (a drone that flipped over).
 
     python tools/pool_align.py results/cpu/diagnostics/align-mse/DroneRun/seed*/alignment.json
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 from sdt.experiments.alignment import grid_table
@@ -28,9 +29,16 @@ def _grid(path: Path) -> dict:
         raise ValueError(msg) from e
 
 
+def _total(counts) -> Optional[int]:
+    """The runs' counts summed; None when a grid was written before they were kept."""
+    counts = list(counts)
+    return None if None in counts else int(sum(counts))
+
+
 def pool(paths: Sequence[Path]) -> dict:
     """The grids' mean at every point (the runs must share task, method and grid), and
-    each point's per-run rates under "rates"."""
+    each point's per-run rates under "rates" and the episodes that ended early, summed over
+    the runs, under "ended_early"."""
     grids = [_grid(p) for p in paths]
     first = grids[0]
     for p, g in zip(paths[1:], grids[1:]):
@@ -39,7 +47,8 @@ def pool(paths: Sequence[Path]) -> dict:
             raise ValueError(msg)
     cells = [{"target_return": R, "target_suffix": S,
               "summary": {k: float(np.mean([g["cells"][(R, S)][k] for g in grids])) for k in KEYS},
-              "rates": [g["cells"][(R, S)]["rate"] for g in grids]}
+              "rates": [g["cells"][(R, S)]["rate"] for g in grids],
+              "ended_early": _total(g["cells"][(R, S)].get("ended_early") for g in grids)}
              for (R, S) in first["cells"]]
     return {"task": first["task"], "algo": first["algo"], "runs": len(grids), "cells": cells}
 
@@ -57,8 +66,9 @@ def main(argv=None) -> None:
     print(grid_table(res))
     print("\nper-run rates:")
     for c in sorted(res["cells"], key=lambda c: (c["target_return"], c["target_suffix"])):
+        early = "" if c["ended_early"] is None else f"; ended early {c['ended_early']}"
         print(f"  return {c['target_return']:g}, suffix {c['target_suffix']:g}: "
-              + ", ".join(f"{r:.2f}" for r in c["rates"]))
+              + ", ".join(f"{r:.2f}" for r in c["rates"]) + early)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,21 @@ def test_pools_each_grid_point_over_the_runs(tmp_path, capsys):
     pool_align.main([str(a), str(b)])
     out = capsys.readouterr().out
     assert "mean of 2 runs" in out and "| 400 | 0.20 / 405 / -0.030 | 0.40 / 390 / +0.000 |" in out
-    assert "return 300, suffix 0.1: 0.50, 0.90" in out
+    assert "return 300, suffix 0.1: 0.50, 0.90\n" in out  # grids without the counts: none printed
+    assert by[(300, 0.1)]["ended_early"] is None
+
+
+def test_sums_the_episodes_that_ended_early(tmp_path, capsys):
+    paths = []
+    for name, early in (("a.json", 2), ("b.json", 3)):
+        path = _write(tmp_path / name, {(300, 0.05): (1.0, 290, 0.06)})
+        res = json.loads(path.read_text())
+        res["cells"][0]["summary"]["ended_early"] = early
+        path.write_text(json.dumps(res))
+        paths.append(path)
+    assert pool_align.pool(paths)["cells"][0]["ended_early"] == 5
+    pool_align.main([str(p) for p in paths])
+    assert "return 300, suffix 0.05: 1.00, 1.00; ended early 5" in capsys.readouterr().out
 
 
 def test_refuses_grids_that_do_not_match(tmp_path):
